@@ -1,0 +1,520 @@
+"""One robot as a sans-IO state machine (Algorithms 2 and 3).
+
+``Agent.handle(event, now)`` takes an event (bytes that arrived on a channel, a passed
+deadline, a peer that left) and returns the messages to send, as bytes. It owns no
+socket, thread or clock: ``now`` is passed in (it drives deadlines and the waiting
+time), and an injected ``clock`` only measures compute time for the report. The same
+code runs under the one-process driver and inside the networked agent process.
+
+Per timestep: single-robot FastSLAM on the robot's own data; then, with radio
+neighbours and a multi-robot method, consensus iterations: publish the particle set,
+wait (up to a deadline) for every neighbour's set of the same (timestep, iteration),
+and apply them all at once in a fixed order (descending signal strength, then id).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from agents.consensus import (
+    NeighbourView,
+    add_missing_landmarks,
+    align_labels,
+    fuse_landmarks,
+    metropolis_weights,
+    pose_covariance,
+    posterior_consensus_poses,
+    posterior_consensus_weights,
+    rank_pairing,
+    state_change,
+    weight_consensus_weights,
+)
+from agents.fastslam import FilterParams, observe, predict, resample_if_needed
+from agents.frames import FrameTable, refine_transform, transform_from_detections
+from agents.global_association import best_map, duplicate_slots, match_maps, relabel, unify
+from agents.particles import ParticleSet
+from agents.se2 import compose, inverse, mean_pose, pose_from_detection
+from protocol import (
+    AgentConfig,
+    ConsensusDone,
+    ConsensusMsg,
+    ProtocolError,
+    Report,
+    SensorData,
+    decode,
+    encode,
+)
+
+SENSE = "sense"
+CONSENSUS = "consensus"
+REPORT = "report"
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    """Bytes that arrived on ``channel`` under the key of robot ``sender`` (0: world)."""
+
+    channel: str
+    sender: int
+    payload: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class Deadline:
+    """The wait for neighbours is over (the caller's clock passed ``Agent.deadline``, or
+    the caller knows nothing more will come): go on with the messages that came."""
+
+
+@dataclass(frozen=True, slots=True)
+class PeerLeft:
+    """Robot ``robot`` is gone (its liveliness token vanished): do not wait for it."""
+
+    robot: int
+
+
+Event = Received | Deadline | PeerLeft
+
+
+@dataclass(frozen=True, slots=True)
+class Send:
+    """Bytes to publish on ``channel``; ``to`` are the robots meant to receive them."""
+
+    channel: str
+    payload: bytes
+    to: tuple[int, ...] = ()
+
+
+class Phase(Enum):
+    IDLE = "idle"  # waiting for the next timestep's sensor data
+    ITERATING = "iterating"  # waiting for neighbours' messages of (t, iteration)
+
+
+@dataclass(slots=True)
+class Traffic:
+    """Robot-to-robot bytes and messages of one timestep, per peer."""
+
+    sent: dict[int, int] = field(default_factory=dict)
+    recv: dict[int, int] = field(default_factory=dict)
+    msgs_sent: int = 0
+    msgs_recv: int = 0
+
+    def add_sent(self, peers: tuple[int, ...], size: int) -> None:
+        for p in peers:
+            self.sent[p] = self.sent.get(p, 0) + size
+        self.msgs_sent += len(peers)
+
+    def add_recv(self, peer: int, size: int) -> None:
+        self.recv[peer] = self.recv.get(peer, 0) + size
+        self.msgs_recv += 1
+
+
+@dataclass(slots=True)
+class Step:
+    """What the agent knows about the timestep it is working on."""
+
+    sense: SensorData
+    neighbours: list[int]  # in processing order: descending strength, then id
+    strength: dict[int, float]
+    iteration: int = 0
+    deadline: float = float("inf")
+    wait_start: float = 0.0
+    wait_s: float = 0.0
+    fused: bool = False
+    updates: int = 0
+    last_change: float = -1.0  # own change at the last iteration (-1: none yet)
+    pairing: dict[int, np.ndarray] = field(default_factory=dict)
+    last: dict[int, ConsensusMsg] = field(default_factory=dict)  # newest state per peer
+    done_at: dict[int, int] = field(default_factory=dict)  # peer -> its last iteration
+    types: dict[int, int] = field(default_factory=dict)  # communication type per peer
+
+
+def detection_covariance(det: np.ndarray, detector_heading: float,
+                         cfg: AgentConfig) -> np.ndarray:
+    """Covariance of the pose a detection gives of the detected robot, from the range,
+    bearing and heading noise (the detector's own uncertainty is added separately).
+
+    det : shape (3,) range, bearing, relative heading  ->  shape (3, 3)
+    """
+    a = detector_heading + det[1]
+    J = np.array([[np.cos(a), -det[0] * np.sin(a)], [np.sin(a), det[0] * np.cos(a)]])
+    cov = np.zeros((3, 3))
+    cov[:2, :2] = J @ np.diag([cfg.detect_sigma_range**2, cfg.detect_sigma_bearing**2]) @ J.T
+    cov[2, 2] = cfg.detect_sigma_heading**2
+    return cov
+
+
+class Agent:
+    """A robot's filter and consensus protocol; see the module docstring."""
+
+    def __init__(self, config: AgentConfig, deadline_s: float = 2.0,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.config = config
+        self.robot = config.robot
+        self.params = FilterParams.from_config(config)
+        self.rng = np.random.default_rng(np.random.SeedSequence([config.seed, config.robot]))
+        self.ps = ParticleSet.empty(config.particles)
+        self.frame = config.robot
+        self.T_own = np.zeros(3)  # own start frame expressed in the current frame
+        self.frames = FrameTable()
+        self.phase = Phase.IDLE
+        self.deadline_s = deadline_s
+        self._clock = clock
+        self._queue: deque[SensorData] = deque()
+        self._last_t = -1  # newest timestep queued
+        self._finished_t = -1  # newest timestep done
+        self._step: Step | None = None
+        self._inbox: dict[tuple[int, int, int], ConsensusMsg] = {}  # (t, sender, it)
+        self._done: dict[tuple[int, int], int] = {}  # (t, sender) -> iteration
+        self._traffic: dict[int, Traffic] = {}
+        self._rejections: list[str] = []
+        self._compute_s = 0.0
+        self._mark = 0.0
+        self.left: set[int] = set()
+
+    @property
+    def deadline(self) -> float | None:
+        """When the agent's wait should end (then send it ``Deadline``), or None."""
+        return self._step.deadline if self.phase is Phase.ITERATING and self._step else None
+
+    @property
+    def timestep(self) -> int:
+        """The timestep being worked on, or the last finished one."""
+        return self._step.sense.t if self._step else self._last_t
+
+    # --- events -------------------------------------------------------------------------
+
+    def handle(self, event: Event, now: float) -> list[Send]:
+        """Feed one event; return what to send."""
+        self._mark = self._clock()
+        out: list[Send] = []
+        if isinstance(event, Received):
+            if event.channel == SENSE:
+                self._on_sense(event, now, out)
+            elif event.channel == CONSENSUS:
+                self._on_consensus(event, now, out)
+            else:
+                self._reject(event.sender, f"unknown channel {event.channel!r}")
+        elif isinstance(event, PeerLeft):
+            self.left.add(event.robot)
+            self._advance(now, out)
+        else:
+            self._advance(now, out, force=True)
+        self._compute_s += self._clock() - self._mark
+        return out
+
+    def _reject(self, sender: int | str, reason: str) -> None:
+        self._rejections.append(f"{sender}: {reason}")
+
+    def _on_sense(self, ev: Received, now: float, out: list[Send]) -> None:
+        try:
+            msg = decode(ev.payload, expect=SensorData)
+        except ProtocolError as err:
+            self._reject("world", str(err))
+            return
+        if msg.run != self.config.run or msg.robot != self.robot:
+            self._reject("world", f"sensor data for run {msg.run!r} robot {msg.robot}")
+            return
+        if msg.t <= self._last_t:
+            self._reject("world", f"timestep {msg.t} is not after {self._last_t}")
+            return
+        self._last_t = msg.t
+        self._queue.append(msg)
+        if self.phase is Phase.IDLE:
+            self._start_next(now, out)
+
+    def _on_consensus(self, ev: Received, now: float, out: list[Send]) -> None:
+        current = self._finished_t + 1
+        try:
+            msg = decode(ev.payload)
+            if not isinstance(msg, ConsensusMsg | ConsensusDone):
+                raise ProtocolError(f"unexpected message kind {msg.KIND!r}")
+            if msg.sender != ev.sender:
+                raise ProtocolError(f"sender id {msg.sender} does not match its key "
+                                    f"({ev.sender})")
+            if msg.run != self.config.run:
+                raise ProtocolError(f"message of run {msg.run!r}")
+        except ProtocolError as err:
+            self._traffic_at(current).add_recv(ev.sender, len(ev.payload))
+            self._reject(ev.sender, str(err))
+            return
+        self._traffic_at(max(msg.t, current)).add_recv(ev.sender, len(ev.payload))
+        if msg.t < current:
+            return  # late: that timestep is over
+        if isinstance(msg, ConsensusDone):
+            self._done[(msg.t, msg.sender)] = msg.iteration
+        else:
+            self._inbox[(msg.t, msg.sender, msg.iteration)] = msg
+        self._advance(now, out)
+
+    def _traffic_at(self, t: int) -> Traffic:
+        return self._traffic.setdefault(t, Traffic())
+
+    # --- one timestep -------------------------------------------------------------------
+
+    def _start_next(self, now: float, out: list[Send]) -> None:
+        while self.phase is Phase.IDLE and self._queue:
+            sense = self._queue.popleft()
+            self._slam_step(sense)
+            order = sorted(zip(sense.nbr_strength.tolist(), sense.nbr_ids.tolist(),
+                               strict=True), key=lambda p: (-p[0], p[1]))
+            neighbours = [j for _, j in order]
+            self._step = Step(sense, neighbours, {j: s for s, j in order})
+            if self.config.method == "single" or not neighbours:
+                self._finish(out)
+                continue
+            self.phase = Phase.ITERATING
+            self._send_state(now, out)
+            self._advance(now, out)
+
+    def _slam_step(self, sense: SensorData) -> None:
+        """Single-robot FastSLAM: predict, observe, resample (Algorithm 2, line 3)."""
+        ps = self.ps
+        # Controls are in the robot's body frame, so prediction works in any frame.
+        ps.poses = predict(ps.poses, sense.dts, sense.controls, self.params, self.rng)
+        observe(ps, sense.obs, sense.obs_ids, self.params, self.robot, sense.t)
+        resample_if_needed(ps, self.params, self.rng)
+
+    @property
+    def _iterations(self) -> int:
+        return 1 if self.config.method == "no-consensus" else self.config.iterations
+
+    def _send_state(self, now: float, out: list[Send]) -> None:
+        step = self._step
+        assert step is not None
+        step.iteration += 1
+        step.wait_start = now
+        step.deadline = now + self.deadline_s
+        ps, w = self.ps, self.ps.width
+        frm, to, Ts = self.frames.arrays()
+        sense = step.sense
+        msg = ConsensusMsg(
+            run=self.config.run, sender=self.robot, t=sense.t, iteration=step.iteration,
+            frame=self.frame, degree=len(step.neighbours),
+            change=step.last_change,
+            log_w=ps.log_w, poses=ps.poses, means=ps.means[:, :w], covs=ps.covs[:, :w],
+            labels=ps.labels[:, :w], counts=ps.counts[:, :w],
+            det_ids=sense.det_ids, det=sense.det, det_has_heading=sense.det_has_heading,
+            frame_from=frm, frame_to=to, frame_T=Ts)
+        self._publish(CONSENSUS, encode(msg), tuple(step.neighbours), out)
+
+    def _publish(self, channel: str, payload: bytes, to: tuple[int, ...],
+                 out: list[Send]) -> None:
+        assert self._step is not None
+        self._traffic_at(self._step.sense.t).add_sent(to, len(payload))
+        out.append(Send(channel, payload, to))
+
+    def _expected(self, step: Step) -> list[int]:
+        """Neighbours whose message of the current iteration is still to come."""
+        t, it = step.sense.t, step.iteration
+        return [j for j in step.neighbours
+                if j not in self.left and self._done.get((t, j), it) >= it
+                and (t, j, it) not in self._inbox]
+
+    def _advance(self, now: float, out: list[Send], force: bool = False) -> None:
+        while self.phase is Phase.ITERATING:
+            step = self._step
+            assert step is not None
+            if self._expected(step) and not force:
+                return
+            force = False
+            step.wait_s += max(0.0, now - step.wait_start)
+            if self._iterate(step):
+                if step.iteration < self._iterations:
+                    self._publish(CONSENSUS, encode(ConsensusDone(
+                        run=self.config.run, sender=self.robot, t=step.sense.t,
+                        iteration=step.iteration)), tuple(step.neighbours), out)
+                self._finish(out)
+                self._start_next(now, out)
+                return
+            self._send_state(now, out)
+
+    def _messages(self, step: Step) -> list[ConsensusMsg]:
+        """This iteration's neighbour states, in processing order (a neighbour that
+        stopped iterating contributes the last state it sent)."""
+        t, it = step.sense.t, step.iteration
+        msgs = []
+        for j in step.neighbours:
+            m = self._inbox.pop((t, j, it), None)
+            if m is not None:
+                step.last[j] = m
+            elif self._done.get((t, j), it) < it and j in step.last:
+                m = step.last[j]
+            if m is not None:
+                msgs.append(m)
+        return msgs
+
+    def _iterate(self, step: Step) -> bool:
+        """Apply one consensus iteration; return True when the loop is over."""
+        msgs = self._messages(step)
+        for m in msgs:
+            self.frames.merge(m.frame_from, m.frame_to, m.frame_T)
+            if step.iteration == 1 or m.sender not in step.types:
+                step.types[m.sender] = self._comm_type(step, m)
+        before = self.ps.copy()
+        if self._agree_frame(step, msgs):
+            change = float("inf")
+        else:
+            same = [m for m in msgs if m.frame == self.frame]
+            if same:
+                self._fuse(step, same)
+                step.fused = True
+            change = state_change(before, self.ps)
+        step.updates = step.iteration
+        step.last_change = change if np.isfinite(change) else -1.0
+        if step.iteration >= self._iterations:
+            return True
+        tol = self.config.tolerance
+        return bool(msgs) and change <= tol and all(0.0 <= m.change <= tol for m in msgs)
+
+    # --- frames -------------------------------------------------------------------------
+
+    def _detection_of(self, det_ids: np.ndarray, det: np.ndarray, has_heading: np.ndarray,
+                      robot: int) -> np.ndarray | None:
+        hit = np.nonzero((det_ids == robot) & has_heading)[0]
+        return det[hit[0]] if hit.size else None
+
+    def _comm_type(self, step: Step, m: ConsensusMsg) -> int:
+        mine = bool((step.sense.det_ids == m.sender).any())
+        theirs = bool((m.det_ids == self.robot).any())
+        return 1 if mine and theirs else 2 if mine or theirs else 3
+
+    def _agree_frame(self, step: Step, msgs: list[ConsensusMsg]) -> bool:
+        """Adopt the lowest frame among neighbours to which a transform is known
+        (min-consensus, (9)); return True if the frame changed."""
+        best: tuple[int, np.ndarray, ConsensusMsg] | None = None
+        my_pose = mean_pose(self.ps.poses, self.ps.weights())
+        for m in msgs:
+            if m.frame >= self.frame or (best is not None and m.frame >= best[0]):
+                continue
+            mine = self._detection_of(step.sense.det_ids, step.sense.det,
+                                      step.sense.det_has_heading, m.sender)
+            theirs = self._detection_of(m.det_ids, m.det, m.det_has_heading, self.robot)
+            if mine is not None or theirs is not None:
+                w = np.exp(m.log_w - m.log_w.max())
+                their_pose = mean_pose(m.poses, w / w.sum())
+                T = transform_from_detections(my_pose, their_pose, mine, theirs)
+            else:
+                T = self.frames.find(m.frame, self.frame)
+            if T is not None:
+                best = (m.frame, T, m)
+        if best is None:
+            return False
+        frame, T, m = best
+        b = int(np.argmax(m.log_w))
+        used = m.labels[b] >= 0
+        theirs = (np.asarray(m.means[b, used], float), np.asarray(m.covs[b, used], float),
+                  m.labels[b, used])
+        T = refine_transform(T, best_map(self.ps), theirs, self.params.known,
+                             self.config.map_gate)
+        mine_in_theirs = inverse(T)
+        self.ps.transform(mine_in_theirs)
+        self.frames.add(self.frame, frame, mine_in_theirs)
+        self.T_own = compose(mine_in_theirs, self.T_own)
+        self.frame = frame
+        return True
+
+    # --- fusion -------------------------------------------------------------------------
+
+    def _fuse(self, step: Step, msgs: list[ConsensusMsg]) -> None:
+        self_w, ws = metropolis_weights(len(step.neighbours),
+                                        np.array([m.degree for m in msgs]))
+        self_w = 1.0 - ws.sum()
+        views = [self._view(step, m, float(w)) for m, w in zip(msgs, ws, strict=True)]
+        method = self.config.method
+        ps = self.ps
+        if method == "weight":
+            log_w = weight_consensus_weights(ps, views, self_w)
+            fuse_landmarks(ps, views, self_w)
+            ps.log_w = log_w
+        elif method == "posterior":
+            log_w = posterior_consensus_weights(ps, views, self_w)
+            poses = posterior_consensus_poses(ps, views, self_w)
+            fuse_landmarks(ps, views, self_w)
+            ps.log_w, ps.poses = log_w, poses
+        add_missing_landmarks(ps, views)
+
+    def _view(self, step: Step, m: ConsensusMsg, weight: float) -> NeighbourView:
+        labels = m.labels
+        if not self.params.known:
+            mine_m, mine_c, mine_l = best_map(self.ps)
+            b = int(np.argmax(m.log_w))
+            used = m.labels[b] >= 0
+            pairs = match_maps(mine_m, mine_c, mine_l, np.asarray(m.means[b, used], float),
+                               np.asarray(m.covs[b, used], float), m.labels[b, used],
+                               self.config.map_gate)
+            unify(self.ps, pairs)
+            if pairs.size:
+                target = pairs.min(axis=1)
+                change = pairs[:, 1] != target
+                labels = relabel(labels, pairs[change, 1], target[change])
+                labels = np.where(duplicate_slots(labels), -1, labels)
+        pair = step.pairing.get(m.sender)
+        if pair is None or pair.shape[0] != self.ps.n:
+            pair = step.pairing[m.sender] = rank_pairing(self.ps.log_w, m.log_w)
+        align = align_labels(self.ps.labels, labels[pair])
+        det = self._detection_of(m.det_ids, m.det, m.det_has_heading, self.robot)
+        pose_of_me = pose_of_me_cov = None
+        if det is not None:
+            pose_of_me = compose(m.poses[pair], pose_from_detection(det))
+            their_w = np.exp(m.log_w - m.log_w.max())
+            heading = mean_pose(m.poses, their_w / their_w.sum())[2]
+            pose_of_me_cov = (pose_covariance(pose_of_me, self.ps.weights())
+                              + detection_covariance(det, heading, self.config))
+        return NeighbourView(m.sender, weight, m.log_w, m.poses, m.means.astype(float),
+                             m.covs.astype(float), labels, m.counts, pair, align, pose_of_me,
+                             pose_of_me_cov)
+
+    # --- the end of a timestep ----------------------------------------------------------
+
+    def _finish(self, out: list[Send]) -> None:
+        step = self._step
+        assert step is not None
+        if step.fused and self.config.method == "weight":
+            resample_if_needed(self.ps, self.params, self.rng, force=True)
+        t = step.sense.t
+        now_c = self._clock()
+        self._compute_s += now_c - self._mark
+        self._mark = now_c
+        traffic = self._traffic.pop(t, Traffic())
+        for key in [k for k in self._inbox if k[0] <= t]:
+            del self._inbox[key]
+        for key in [k for k in self._done if k[0] <= t]:
+            del self._done[key]
+        out.append(Send(REPORT, encode(self._report(step, traffic)), ()))
+        self._compute_s = 0.0
+        self._rejections = []
+        self._finished_t = t
+        self._step = None
+        self.phase = Phase.IDLE
+
+    def _report(self, step: Step, traffic: Traffic) -> Report:
+        ps = self.ps
+        b = ps.best()
+        used = ps.labels[b] >= 0
+        covs = ps.covs[b, used]
+        peers = sorted(set(traffic.sent) | set(traffic.recv))
+        nbrs = step.neighbours
+        return Report(
+            run=self.config.run, sender=self.robot, t=step.sense.t, time=step.sense.time,
+            mode="multi" if step.fused else "single", frame=self.frame,
+            transform=self.T_own.copy(), pose=ps.poses[b].copy(),
+            map_means=ps.means[b, used].copy(),
+            map_covs=np.stack([covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]], axis=-1),
+            map_labels=ps.labels[b, used].copy(),
+            nbr_ids=np.array(nbrs, dtype=np.int32),
+            nbr_types=np.array([step.types.get(j, 0) for j in nbrs], dtype=np.int8),
+            nbr_strength=np.array([step.strength[j] for j in nbrs], dtype=float),
+            iterations=step.updates, compute_ms=self._compute_s * 1e3,
+            wait_ms=step.wait_s * 1e3,
+            bytes_sent=sum(traffic.sent.values()), bytes_recv=sum(traffic.recv.values()),
+            msgs_sent=traffic.msgs_sent, msgs_recv=traffic.msgs_recv,
+            peer_ids=np.array(peers, dtype=np.int32),
+            peer_bytes_sent=np.array([traffic.sent.get(p, 0) for p in peers], dtype=np.int64),
+            peer_bytes_recv=np.array([traffic.recv.get(p, 0) for p in peers], dtype=np.int64),
+            rejected=len(self._rejections), rejections=tuple(self._rejections))

@@ -1,0 +1,246 @@
+"""The consensus updates of sections 2.F and 2.G, one iteration at a time.
+
+A robot combines its own particle set with those of its neighbours (already in its
+frame). Particles are paired by the rank of their weights (2.F, after (31)); a
+neighbour's landmark matches one of ours when it has the same label (after global data
+association). Averages use Metropolis weights, the form of (8) that converges to the
+group average on any connected graph. Landmarks are averaged in information form
+(Y = Sigma^-1, y = Y mu): a convex combination of information, i.e. covariance
+intersection, so that fusing the same estimates again never makes them more certain.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import logsumexp
+
+from agents.fastslam import inv2, mahalanobis2
+from agents.particles import ParticleSet
+from agents.se2 import mean_pose, wrap_angle
+
+
+@dataclass(slots=True, eq=False)
+class NeighbourView:
+    """One neighbour's particle set as used by one update, aligned to ours.
+
+    weight : its Metropolis weight;  pair : shape (N,), the neighbour particle paired
+    with each of ours;  align : shape (N, C), for each of our slots the slot of the
+    paired neighbour particle holding the same label (-1: none);  pose_of_me :
+    shape (N, 3), the paired neighbour particle's estimate of our pose from its
+    detection of us, or None;  pose_of_me_cov : shape (3, 3), its uncertainty.
+    """
+
+    robot: int
+    weight: float
+    log_w: np.ndarray
+    poses: np.ndarray
+    means: np.ndarray
+    covs: np.ndarray
+    labels: np.ndarray
+    counts: np.ndarray
+    pair: np.ndarray
+    align: np.ndarray
+    pose_of_me: np.ndarray | None = None
+    pose_of_me_cov: np.ndarray | None = None
+
+
+def metropolis_weights(degree: int, neighbour_degrees: np.ndarray) -> tuple[float, np.ndarray]:
+    """Metropolis-Hastings weights: w_kj = 1 / (1 + max(d_k, d_j)), w_kk = 1 - sum w_kj.
+
+    neighbour_degrees : shape (J,)  ->  (w_kk, shape (J,))
+    """
+    w = 1.0 / (1.0 + np.maximum(degree, neighbour_degrees).astype(float))
+    return float(1.0 - w.sum()), w
+
+
+def rank_pairing(log_w_mine: np.ndarray, log_w_theirs: np.ndarray) -> np.ndarray:
+    """Pair our r-th heaviest particle with the neighbour's r-th heaviest (scaled by rank
+    quantile when the counts differ); ties broken by index.
+
+    log_w_mine : shape (N,);  log_w_theirs : shape (N',)  ->  int array, shape (N,)
+    """
+    n, m = log_w_mine.shape[0], log_w_theirs.shape[0]
+    mine = np.argsort(-log_w_mine, kind="stable")
+    theirs = np.argsort(-log_w_theirs, kind="stable")
+    pair = np.empty(n, dtype=np.intp)
+    pair[mine] = theirs[(np.arange(n) * m) // n]
+    return pair
+
+
+def align_labels(labels: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """For each slot of each particle, the slot of the matching row of ``other`` with
+    the same label, or -1.
+
+    labels : shape (N, C);  other : shape (N, C')  ->  int array, shape (N, C)
+    """
+    n, c = labels.shape
+    out = np.full((n, c), -1, dtype=np.intp)
+    va, vb = labels >= 0, other >= 0
+    if not va.any() or not vb.any():
+        return out
+    _, codes = np.unique(np.concatenate([labels[va], other[vb]]), return_inverse=True)
+    u = int(codes.max()) + 1
+    ra, ca = np.nonzero(va)
+    rb, cb = np.nonzero(vb)
+    key_a = ra * u + codes[: ra.size]
+    key_b = rb * u + codes[ra.size:]
+    order = np.argsort(key_b)
+    sorted_b = key_b[order]
+    pos = np.searchsorted(sorted_b, key_a).clip(0, sorted_b.size - 1)
+    hit = sorted_b[pos] == key_a
+    out[ra[hit], ca[hit]] = cb[order[pos[hit]]]
+    return out
+
+
+def _gather(arr: np.ndarray, view: NeighbourView) -> np.ndarray:
+    """The paired neighbour particle's value for each of our slots (garbage where
+    ``align`` is -1). arr : shape (N', C', ...)  ->  shape (N, C, ...)"""
+    return arr[view.pair[:, None], np.maximum(view.align, 0)]
+
+
+def fuse_landmarks(ps: ParticleSet, views: list[NeighbourView], self_weight: float) -> None:
+    """Average each of our landmarks with the neighbours' estimates of it in information
+    form; a neighbour lacking it contributes our own estimate (its weight stays home).
+
+    Y = sum_j w_j Sigma_j^-1,  y = sum_j w_j Sigma_j^-1 mu_j,  Sigma = Y^-1, mu = Sigma y
+    """
+    width = ps.width
+    if width == 0 or not views:
+        return
+    mine = ps.labels[:, :width] >= 0
+    own_Y, _ = inv2(ps.covs[:, :width])
+    own_y = (own_Y @ ps.means[:, :width, :, None])[..., 0]
+    Y = self_weight * own_Y
+    y = self_weight * own_y
+    for v in views:
+        has = (v.align[:, :width] >= 0) & mine
+        their_Y, _ = inv2(_gather(v.covs, v)[:, :width])
+        their_y = (their_Y @ _gather(v.means, v)[:, :width, :, None])[..., 0]
+        Y = Y + v.weight * np.where(has[..., None, None], their_Y, own_Y)
+        y = y + v.weight * np.where(has[..., None], their_y, own_y)
+    covs, _ = inv2(Y)
+    covs = 0.5 * (covs + np.swapaxes(covs, -1, -2))
+    means = (covs @ y[..., None])[..., 0]
+    ps.means[:, :width] = np.where(mine[..., None], means, ps.means[:, :width])
+    ps.covs[:, :width] = np.where(mine[..., None, None], covs, ps.covs[:, :width])
+
+
+def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView]) -> int:
+    """Copy into each of our particles the landmarks its paired neighbour particles hold
+    and it lacks (the union of the data association tables (20)). Returns the count."""
+    added = 0
+    for v in views:
+        theirs = v.labels[v.pair]  # (N, C')
+        present = align_labels(theirs, ps.labels) >= 0
+        rows, cols = np.nonzero((theirs >= 0) & ~present)
+        if rows.size:
+            src = v.pair[rows]
+            ps.insert(rows, v.means[src, cols], v.covs[src, cols], theirs[rows, cols],
+                      v.counts[src, cols])
+            added += rows.size
+    return added
+
+
+def cross_log_likelihood(ps: ParticleSet, view: NeighbourView) -> np.ndarray:
+    """Agreement of each of our particles with its paired neighbour particle over their
+    shared landmarks ((29), in Cartesian form): sum_f -1/2 d^T (Sigma_k + Sigma_k')^-1 d,
+    d = m_k - m_k'. The normalising determinant is left out so that identical maps
+    score zero for every particle (identical sets are a fixed point).
+
+    ->  shape (N,)
+    """
+    width = ps.width
+    if width == 0:
+        return np.zeros(ps.n)
+    has = (view.align[:, :width] >= 0) & (ps.labels[:, :width] >= 0)
+    d = ps.means[:, :width] - _gather(view.means, view)[:, :width]
+    S_inv, _ = inv2(ps.covs[:, :width] + _gather(view.covs, view)[:, :width])
+    return np.where(has, -0.5 * mahalanobis2(d, S_inv), 0.0).sum(axis=1)
+
+
+def weight_consensus_weights(ps: ParticleSet, views: list[NeighbourView],
+                             self_weight: float) -> np.ndarray:
+    """Weight consensus (28)-(33): per neighbour, our weights times the cross-likelihood,
+    normalised, w^G; the new weight is the normalised Metropolis average of our weight
+    and every w^G.   ->  log weights, shape (N,)
+    """
+    w = ps.weights()
+    total = self_weight * w
+    for v in views:
+        log_g = ps.log_w + cross_log_likelihood(ps, v)
+        total = total + v.weight * np.exp(log_g - logsumexp(log_g))
+    return np.log(np.maximum(total / total.sum(), 1e-300))
+
+
+def posterior_consensus_weights(ps: ParticleSet, views: list[NeighbourView],
+                                self_weight: float) -> np.ndarray:
+    """Posterior consensus (35): the Metropolis average of the paired particles' weights.
+
+    ->  log weights, shape (N,)
+    """
+    total = self_weight * ps.weights()
+    for v in views:
+        theirs = np.exp(v.log_w - logsumexp(v.log_w))
+        total = total + v.weight * theirs[v.pair]
+    return np.log(np.maximum(total / total.sum(), 1e-300))
+
+
+def pose_covariance(poses: np.ndarray, weights: np.ndarray, floor: float = 1e-6) -> np.ndarray:
+    """Weighted sample covariance of poses (heading deviations wrapped), with a small
+    floor on the diagonal so that a collapsed particle cloud stays invertible.
+
+    poses : shape (N, 3);  weights : shape (N,), summing to 1  ->  shape (3, 3)
+    """
+    mean = mean_pose(poses, weights)
+    d = poses - mean
+    d[:, 2] = wrap_angle(d[:, 2])
+    cov = (weights[:, None] * d).T @ d
+    return 0.5 * (cov + cov.T) + floor * np.eye(3)
+
+
+def posterior_consensus_poses(ps: ParticleSet, views: list[NeighbourView],
+                              self_weight: float) -> np.ndarray:
+    """Posterior consensus (35) on poses: our pose averaged with the neighbours'
+    estimates of it from their detections of us, in information form like the
+    landmarks, so that a precise own estimate is not dragged by a noisy detection
+    (the paper's P). A neighbour without a detection leaves its weight on our pose.
+
+    Y = w_kk P_k^-1 + sum_j w_kj P_j^-1 (P_k for neighbours without a detection);
+    x <- x + Y^-1 sum_j w_kj P_j^-1 (rho_j - x), headings through wrapped differences.
+
+    ->  shape (N, 3)
+    """
+    own_Y = np.linalg.inv(pose_covariance(ps.poses, ps.weights()))
+    Y = self_weight * own_Y
+    pull = np.zeros_like(ps.poses)
+    for v in views:
+        if v.pose_of_me is None or v.pose_of_me_cov is None:
+            Y = Y + v.weight * own_Y
+            continue
+        Yj = v.weight * np.linalg.inv(v.pose_of_me_cov)
+        delta = v.pose_of_me - ps.poses
+        delta[:, 2] = wrap_angle(delta[:, 2])
+        Y = Y + Yj
+        pull = pull + delta @ Yj.T
+    out = ps.poses + pull @ np.linalg.inv(Y).T
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
+
+
+def state_change(before: ParticleSet, after: ParticleSet) -> float:
+    """Largest change between two states of the same particles: weights relative to
+    uniform (|dw| N), positions and landmark means in metres, headings in radians.
+    Landmarks that appeared count as an infinite change."""
+    n = before.n
+    dw = np.abs(after.weights() - before.weights()).max() * n
+    dp = np.abs(after.poses[:, :2] - before.poses[:, :2]).max()
+    dth = np.abs(wrap_angle(after.poses[:, 2] - before.poses[:, 2])).max()
+    width = max(before.width, after.width)
+    lb, la = before.labels[:, :width], after.labels[:, :width]
+    if la.shape != lb.shape or (la != lb).any():
+        return float("inf")
+    used = la >= 0
+    dm = np.abs(after.means[:, :width] - before.means[:, :width])[used].max(initial=0.0)
+    return float(max(dw, dp, dth, dm))

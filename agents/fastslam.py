@@ -1,0 +1,355 @@
+"""Vectorised FastSLAM 1.0 (paper (13)-(16)): sample the motion model, associate each
+observation per particle by maximum likelihood, update the landmark EKFs, weigh the
+particles in the log domain and resample when the effective sample size drops.
+
+All functions work on every particle at once; shapes use N particles, W candidate
+landmark slots and Z observations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import logsumexp
+
+from agents.particles import COUNT_MAX, ParticleSet, find_slots, mint_labels
+from agents.resampling import RESAMPLERS, effective_sample_size
+from agents.se2 import wrap_angle
+from protocol.messages import AgentConfig
+
+_EPS = 1e-9
+
+
+@dataclass(frozen=True, slots=True)
+class FilterParams:
+    """The filter's models and thresholds (from the run's AgentConfig)."""
+
+    motion_model: str
+    wheelbase: float
+    sigma_v: float
+    sigma_turn: float
+    R: np.ndarray  # observation noise, shape (2, 2): range, bearing
+    sensor_range: float
+    sensor_fov: float
+    gate_known: float
+    gate_new: float
+    known: bool
+    resample_ess: float
+    resampler: Callable[[np.ndarray, np.random.Generator], np.ndarray]
+
+    @classmethod
+    def from_config(cls, cfg: AgentConfig) -> FilterParams:
+        return cls(
+            motion_model=cfg.motion_model,
+            wheelbase=cfg.wheelbase,
+            sigma_v=cfg.sigma_v,
+            sigma_turn=cfg.sigma_turn,
+            R=np.diag([cfg.sigma_range**2, cfg.sigma_bearing**2]),
+            sensor_range=cfg.sensor_range,
+            sensor_fov=cfg.sensor_fov,
+            gate_known=cfg.gate_known,
+            gate_new=cfg.gate_new,
+            known=cfg.association == "known",
+            resample_ess=cfg.resample_ess,
+            resampler=RESAMPLERS[cfg.resampler],
+        )
+
+    @property
+    def log_p0(self) -> float:
+        """Log-likelihood charged for an observation no landmark explains: that of an
+        innovation on the association gate under the bare sensor noise."""
+        return float(-0.5 * self.gate_known - 0.5 * np.log(np.linalg.det(2 * np.pi * self.R)))
+
+
+# --- motion -----------------------------------------------------------------------------
+
+def predict(poses: np.ndarray, dts: np.ndarray, controls: np.ndarray, p: FilterParams,
+            rng: np.random.Generator) -> np.ndarray:
+    """Sample x_t ~ p(x_t | x_t-1, u_t) (13) through all control steps of a timestep.
+
+    Each control step gets its own noise draw. The heading change of a step depends on
+    the controls only, so the whole sequence is integrated with cumulative sums.
+    Bicycle (37): x += v dt cos(G + th), th += v dt sin(G) / h. Unicycle: x += v dt cos th,
+    th += w dt.
+
+    poses : shape (N, 3);  dts : shape (S,);  controls : shape (S, 2)  ->  shape (N, 3)
+    """
+    steps = dts.shape[0]
+    if steps == 0:
+        return poses
+    noise = rng.standard_normal((poses.shape[0], steps, 2))
+    v = controls[None, :, 0] + p.sigma_v * noise[..., 0]  # (N, S)
+    turn = controls[None, :, 1] + p.sigma_turn * noise[..., 1]
+    if p.motion_model == "bicycle":
+        dth = v * dts * np.sin(turn) / p.wheelbase
+        offset = turn
+    else:
+        dth = turn * dts
+        offset = 0.0
+    cum = np.cumsum(dth, axis=1)
+    th_before = poses[:, 2:3] + cum - dth  # heading at the start of each step
+    step = v * dts
+    out = np.empty_like(poses)
+    out[:, 0] = poses[:, 0] + (step * np.cos(th_before + offset)).sum(axis=1)
+    out[:, 1] = poses[:, 1] + (step * np.sin(th_before + offset)).sum(axis=1)
+    out[:, 2] = wrap_angle(poses[:, 2] + cum[:, -1])
+    return out
+
+
+# --- measurement model -------------------------------------------------------------------
+
+def inv2(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse and determinant of 2x2 matrices.
+
+    S : shape (..., 2, 2)  ->  (shape (..., 2, 2), shape (...))
+    """
+    a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
+    det = a * d - b * c
+    inv = np.empty_like(S)
+    inv[..., 0, 0] = d
+    inv[..., 0, 1] = -b
+    inv[..., 1, 0] = -c
+    inv[..., 1, 1] = a
+    return inv / det[..., None, None], det
+
+
+def observation_model(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
+                      R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted range-bearing (38), its Jacobian wrt the landmark, and the innovation
+    covariance S = H Sigma H^T + R (27).
+
+    poses : shape (..., 3);  means : shape (..., 2);  covs : shape (..., 2, 2)
+    ->  zhat : shape (..., 2);  H : shape (..., 2, 2);  S : shape (..., 2, 2)
+    """
+    dx = means[..., 0] - poses[..., 0]
+    dy = means[..., 1] - poses[..., 1]
+    q = np.maximum(dx * dx + dy * dy, _EPS)  # guard a landmark on top of the robot
+    r = np.sqrt(q)
+    zhat = np.stack([r, wrap_angle(np.arctan2(dy, dx) - poses[..., 2])], axis=-1)
+    H = np.empty((*dx.shape, 2, 2))
+    H[..., 0, 0] = dx / r
+    H[..., 0, 1] = dy / r
+    H[..., 1, 0] = -dy / q
+    H[..., 1, 1] = dx / q
+    S = H @ covs @ np.swapaxes(H, -1, -2) + R
+    return zhat, H, S
+
+
+def innovation(z: np.ndarray, zhat: np.ndarray) -> np.ndarray:
+    """z - zhat with the bearing wrapped.  z, zhat : shape (..., 2)  ->  shape (..., 2)"""
+    nu = z - zhat
+    nu[..., 1] = wrap_angle(nu[..., 1])
+    return nu
+
+
+def mahalanobis2(nu: np.ndarray, S_inv: np.ndarray) -> np.ndarray:
+    """nu^T S^-1 nu.   nu : shape (..., 2);  S_inv : shape (..., 2, 2)  ->  shape (...)"""
+    return (nu[..., 0] * (S_inv[..., 0, 0] * nu[..., 0] + S_inv[..., 0, 1] * nu[..., 1])
+            + nu[..., 1] * (S_inv[..., 1, 0] * nu[..., 0] + S_inv[..., 1, 1] * nu[..., 1]))
+
+
+def ekf_update(poses: np.ndarray, means: np.ndarray, covs: np.ndarray, z: np.ndarray,
+               R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One EKF update per (particle, landmark, observation) triple, Joseph form.
+
+    poses : shape (K, 3);  means : shape (K, 2);  covs : shape (K, 2, 2);  z : shape (K, 2)
+    ->  new means (K, 2), new covariances (K, 2, 2), log-likelihoods (K,) of z (24)
+    """
+    zhat, H, S = observation_model(poses, means, covs, R)
+    S_inv, det = inv2(S)
+    nu = innovation(z, zhat)
+    Ht = np.swapaxes(H, -1, -2)
+    gain = covs @ Ht @ S_inv  # K = Sigma H^T S^-1
+    new_means = means + (gain @ nu[..., None])[..., 0]
+    A = np.eye(2) - gain @ H
+    new_covs = A @ covs @ np.swapaxes(A, -1, -2) + gain @ R @ np.swapaxes(gain, -1, -2)
+    new_covs = 0.5 * (new_covs + np.swapaxes(new_covs, -1, -2))
+    # log N(nu; 0, S) (24)
+    loglik = -0.5 * mahalanobis2(nu, S_inv) - 0.5 * np.log((2 * np.pi) ** 2 * det)
+    return new_means, new_covs, loglik
+
+
+def init_landmarks(poses: np.ndarray, z: np.ndarray, R: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """New landmarks from observations: m = x + r (cos(th + b), sin(th + b)),
+    Sigma = G R G^T with G the Jacobian of m wrt (r, b).
+
+    poses : shape (K, 3);  z : shape (K, 2)  ->  means (K, 2), covs (K, 2, 2)
+    """
+    a = poses[:, 2] + z[:, 1]
+    c, s = np.cos(a), np.sin(a)
+    means = poses[:, :2] + z[:, :1] * np.stack([c, s], axis=-1)
+    G = np.empty((z.shape[0], 2, 2))
+    G[:, 0, 0] = c
+    G[:, 0, 1] = -z[:, 0] * s
+    G[:, 1, 0] = s
+    G[:, 1, 1] = z[:, 0] * c
+    covs = G @ R @ np.swapaxes(G, -1, -2)
+    return means, 0.5 * (covs + np.swapaxes(covs, -1, -2))
+
+
+# --- data association -------------------------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class Association:
+    """Per particle and observation: the slot it updates (-1: none), whether it creates a
+    new landmark, and, per candidate slot, whether it was seen or only near an
+    observation (for the existence counters).
+
+    slot, new : shape (N, Z);  cols : shape (W,) candidate slots;  near : shape (N, W)
+    """
+
+    slot: np.ndarray
+    new: np.ndarray
+    cols: np.ndarray
+    near: np.ndarray
+
+
+def _unique_per_particle(slot: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """Keep, where several observations of one particle chose the same slot, only the
+    best-scoring one (the others become unassociated).
+
+    slot, score : shape (N, Z)  ->  slot, shape (N, Z)
+    """
+    n_idx, z_idx = np.nonzero(slot >= 0)
+    if n_idx.size < 2:
+        return slot
+    key = n_idx * (slot.max() + 1) + slot[n_idx, z_idx]
+    order = np.lexsort((score[n_idx, z_idx], key))
+    dup = np.zeros(order.size, dtype=bool)
+    dup[1:] = key[order][1:] == key[order][:-1]
+    out = slot.copy()
+    out[n_idx[order[dup]], z_idx[order[dup]]] = -1
+    return out
+
+
+def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams) -> Association:
+    """Per-particle maximum-likelihood association (15) with two gates: an observation
+    updates the most likely landmark whose Mahalanobis distance is below ``gate_known``;
+    it creates a landmark when every distance exceeds ``gate_new``; in between it is
+    ambiguous and ignored.
+
+    obs : shape (Z, 2)
+    """
+    n, z_count = ps.n, obs.shape[0]
+    width = ps.width
+    # Candidates: slots that are within sensor range (plus a margin) of some particle.
+    margin = max(5.0 * np.sqrt(p.R[0, 0]), 0.1 * p.sensor_range)
+    d = ps.means[:, :width] - ps.poses[:, None, :2]
+    near_range = (ps.labels[:, :width] >= 0) & (
+        (d * d).sum(-1) < (p.sensor_range + margin) ** 2)
+    cols = np.nonzero(near_range.any(axis=0))[0]
+    slot = np.full((n, z_count), -1)
+    if cols.size == 0 or z_count == 0:
+        return Association(slot, np.ones((n, z_count), bool), cols,
+                           np.zeros((n, cols.size), bool))
+    valid = near_range[:, cols]  # (N, W)
+    zhat, _, S = observation_model(ps.poses[:, None, :], ps.means[:, cols], ps.covs[:, cols],
+                                   p.R)
+    S_inv, det = inv2(S)
+    nu = innovation(obs[None, :, None, :], zhat[:, None, :, :])  # (N, Z, W, 2)
+    d2 = mahalanobis2(nu, S_inv[:, None])  # (N, Z, W)
+    d2 = np.where(valid[:, None, :], d2, np.inf)
+    # Maximum likelihood: minimise d2 + log|S| among the gated candidates.
+    score = np.where(d2 < p.gate_known, d2 + np.log(det)[:, None, :], np.inf)
+    best = score.argmin(axis=2)
+    best_score = np.take_along_axis(score, best[..., None], axis=2)[..., 0]
+    chosen = np.isfinite(best_score)
+    slot = np.where(chosen, cols[best], -1)
+    slot = _unique_per_particle(slot, best_score)
+    min_d2 = d2.min(axis=2)
+    new = ~chosen & (min_d2 > p.gate_new)
+    near = (d2 < p.gate_new).any(axis=1)  # (N, W)
+    return Association(slot, new, cols, near)
+
+
+def associate_known(ps: ParticleSet, obs_ids: np.ndarray) -> Association:
+    """Known association: an observation updates the slot labelled with its id, or
+    creates it."""
+    slot = find_slots(ps.labels[:, :ps.width], obs_ids.astype(np.int64))
+    empty = np.zeros(0, dtype=np.intp)
+    return Association(slot, slot < 0, empty, np.zeros((ps.n, 0), bool))
+
+
+# --- the observation step ---------------------------------------------------------------
+
+@dataclass(frozen=True, slots=True)
+class ObserveStats:
+    associated: int  # (particle, observation) pairs that updated a landmark
+    created: int  # landmarks created over all particles
+    deleted: int  # landmarks removed by the existence counters
+
+
+def observe(ps: ParticleSet, obs: np.ndarray, obs_ids: np.ndarray, p: FilterParams,
+            robot: int, t: int) -> ObserveStats:
+    """Update the particle set in place with one timestep's observations: associate,
+    update the landmark EKFs, weigh (14), create new landmarks, and (unknown association)
+    drop landmarks that were expected but not seen often enough.
+
+    obs : shape (Z, 2) range, bearing;  obs_ids : shape (Z,) true ids (known mode)
+    """
+    assoc = associate_known(ps, obs_ids) if p.known else associate_unknown(ps, obs, p)
+    n_idx, z_idx = np.nonzero(assoc.slot >= 0)
+    cols = assoc.slot[n_idx, z_idx]
+    loglik = np.zeros(0)
+    if n_idx.size:
+        means, covs, loglik = ekf_update(ps.poses[n_idx], ps.means[n_idx, cols],
+                                         ps.covs[n_idx, cols], obs[z_idx], p.R)
+        ps.means[n_idx, cols] = means
+        ps.covs[n_idx, cols] = covs
+    # w_t = w_t-1 p(z_t | x_t, m) (14), in logs; an unexplained observation costs p0.
+    gain = np.zeros(ps.n)
+    np.add.at(gain, n_idx, loglik)
+    if not p.known:
+        gain += p.log_p0 * (obs.shape[0] - np.bincount(n_idx, minlength=ps.n))
+    ps.log_w = ps.log_w + gain
+    ps.normalise()
+
+    deleted = 0
+    if not p.known and assoc.cols.size:
+        deleted = _update_existence(ps, assoc, n_idx, cols, p)
+
+    new_n, new_z = np.nonzero(assoc.new)
+    if new_n.size:
+        means, covs = init_landmarks(ps.poses[new_n], obs[new_z], p.R)
+        labels = obs_ids[new_z].astype(np.int64) if p.known else mint_labels(robot, t, new_z)
+        ps.insert(new_n, means, covs, labels, 1)
+    return ObserveStats(int(n_idx.size), int(new_n.size), deleted)
+
+
+def _update_existence(ps: ParticleSet, assoc: Association, n_idx: np.ndarray,
+                      cols: np.ndarray, p: FilterParams) -> int:
+    """Count +1 for a landmark seen, -1 for one expected in view (well inside range and
+    field of view) but not seen nor near any observation; delete it below zero."""
+    c = assoc.cols
+    seen = np.zeros((ps.n, ps.capacity), dtype=bool)
+    seen[n_idx, cols] = True
+    d = ps.means[:, c] - ps.poses[:, None, :2]
+    rng2 = (d * d).sum(-1)
+    bearing = wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - ps.poses[:, 2:3])
+    in_view = ((ps.labels[:, c] >= 0) & (rng2 < (0.9 * p.sensor_range) ** 2)
+               & (np.abs(bearing) < 0.45 * p.sensor_fov))
+    missed = in_view & ~seen[:, c] & ~assoc.near
+    counts = ps.counts[:, c].astype(np.int32) + seen[:, c] - missed
+    ps.counts[:, c] = np.minimum(counts, COUNT_MAX)
+    dead = np.zeros_like(seen)
+    dead[:, c] = counts < 0
+    ps.delete(dead)
+    return int(dead.sum())
+
+
+def resample_if_needed(ps: ParticleSet, p: FilterParams, rng: np.random.Generator,
+                       force: bool = False) -> bool:
+    """Resample when the effective sample size falls below ``resample_ess * N``."""
+    w = ps.weights()
+    if not force and effective_sample_size(w) >= p.resample_ess * ps.n:
+        return False
+    ps.select(p.resampler(w, rng))
+    return True
+
+
+def normalised(log_w: np.ndarray) -> np.ndarray:
+    """Log weights shifted so that they sum to one in the linear domain."""
+    return log_w - logsumexp(log_w)

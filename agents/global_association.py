@@ -1,0 +1,103 @@
+"""Global data association (20)-(22): which landmarks of two robots are the same.
+
+Landmarks already carrying the same label are the same. The others are paired by a
+gated, one-to-one nearest-neighbour assignment on the Mahalanobis distance of the two
+best particles' estimates (in the common frame); a pair then takes the smaller of its
+two labels on both robots, so that the label tables converge by min-consensus (22).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from agents.fastslam import inv2, mahalanobis2
+from agents.particles import ParticleSet
+
+_FAR = 1e12
+
+
+def match_indices(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
+                  means_b: np.ndarray, covs_b: np.ndarray, labels_b: np.ndarray,
+                  gate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (ia, ib) of landmarks judged the same, among those whose labels the other
+    map lacks: a one-to-one assignment on the Mahalanobis distance, within ``gate``.
+
+    means_* : shape (A, 2) / (B, 2);  covs_* : shape (A, 2, 2) / (B, 2, 2);
+    labels_* : shape (A,) / (B,);  gate : chi-square bound  ->  two int arrays, shape (P,)
+    """
+    ia = np.nonzero(~np.isin(labels_a, labels_b))[0]
+    ib = np.nonzero(~np.isin(labels_b, labels_a))[0]
+    if ia.size == 0 or ib.size == 0:
+        return ia[:0], ib[:0]
+    d = means_a[ia, None, :] - means_b[None, ib, :]
+    S_inv, _ = inv2(covs_a[ia, None] + covs_b[None, ib])
+    d2 = mahalanobis2(d, S_inv)
+    cost = np.where(d2 < gate, d2, _FAR)
+    rows, cols = linear_sum_assignment(cost)
+    ok = cost[rows, cols] < _FAR
+    return ia[rows[ok]], ib[cols[ok]]
+
+
+def match_maps(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
+               means_b: np.ndarray, covs_b: np.ndarray, labels_b: np.ndarray,
+               gate: float) -> np.ndarray:
+    """Label pairs (a, b), a != b, judged to be the same landmark (see match_indices).
+
+    ->  int64 array, shape (P, 2)
+    """
+    ia, ib = match_indices(means_a, covs_a, labels_a, means_b, covs_b, labels_b, gate)
+    return np.stack([labels_a[ia], labels_b[ib]], axis=1)
+
+
+def best_map(ps: ParticleSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The best particle's landmarks: means (M, 2), covs (M, 2, 2), labels (M,)."""
+    i = ps.best()
+    used = ps.labels[i] >= 0
+    return ps.means[i, used], ps.covs[i, used], ps.labels[i, used]
+
+
+def relabel(labels: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """Replace label old[j] by new[j] everywhere.
+
+    labels : shape (...);  old, new : shape (P,), old unique  ->  shape (...)
+    """
+    if old.size == 0:
+        return labels
+    order = np.argsort(old)
+    old_s, new_s = old[order], new[order]
+    pos = np.searchsorted(old_s, labels).clip(0, old_s.size - 1)
+    hit = old_s[pos] == labels
+    return np.where(hit, new_s[pos], labels)
+
+
+def duplicate_slots(labels: np.ndarray) -> np.ndarray:
+    """Slots whose label already occurs at a lower slot of the same particle.
+
+    labels : shape (N, C)  ->  bool, shape (N, C)
+    """
+    order = np.argsort(labels, axis=1, kind="stable")
+    s = np.take_along_axis(labels, order, axis=1)
+    dup_sorted = np.zeros(labels.shape, dtype=bool)
+    dup_sorted[:, 1:] = (s[:, 1:] == s[:, :-1]) & (s[:, 1:] >= 0)
+    dup = np.zeros(labels.shape, dtype=bool)
+    np.put_along_axis(dup, order, dup_sorted, axis=1)
+    return dup
+
+
+def unify(ps: ParticleSet, pairs: np.ndarray, mine_first: bool = True) -> int:
+    """Give each matched pair the smaller of its labels in this robot's particles.
+
+    pairs : shape (P, 2) of (this robot's label, the neighbour's label) if
+    ``mine_first``, else the reverse. Returns the number of slots dropped because a
+    particle then held one label twice.
+    """
+    if pairs.size == 0:
+        return 0
+    mine = pairs[:, 0] if mine_first else pairs[:, 1]
+    target = pairs.min(axis=1)
+    change = mine != target
+    ps.labels = relabel(ps.labels, mine[change], target[change])
+    dup = duplicate_slots(ps.labels)
+    ps.delete(dup)
+    return int(dup.sum())

@@ -1,0 +1,390 @@
+"""The results-folder recorder (DESIGN.md section 7).
+
+A ``Recorder`` consumes the messages a run produces (``WorldInfo``, ``GroundTruth`` and
+every agent's ``Report``) and writes::
+
+    scenario.toml                      the resolved scenario (WorldInfo.scenario_toml)
+    metrics.csv                        one row per robot per timestep (METRICS_COLUMNS)
+    trajectories/robot<k>.est.tum      best-particle pose, world frame, TUM
+    trajectories/robot<k>.gt.tum       true pose at the same timestamps, TUM
+    maps/robot<k>.csv                  final best-particle map, world frame (on close)
+    maps/landmarks.csv                 true landmarks
+    events.jsonl                       joins, leaves, rejected messages, caller's events
+    summary.json                       per-robot and total results (on close)
+
+Reports and ground truth may arrive in any order: a metrics row (and its two TUM lines)
+is written, and flushed, as soon as the world info, the truth of timestep t and the
+report of robot k at t are all in. Estimates are mapped to the world frame with the true
+start pose of the robot whose frame the report names.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import statistics
+from collections import Counter
+from pathlib import Path
+from types import TracebackType
+from typing import Any, NamedTuple, Self, TextIO
+
+import numpy as np
+
+from cslam.metrics import (
+    ate_rmse,
+    covs_to_world,
+    map_metrics,
+    points_to_world,
+    position_error,
+    se2_to_world,
+)
+from protocol.messages import GroundTruth, Report, WorldInfo
+
+
+class _Row(NamedTuple):
+    """One line of metrics.csv; the field order is the column order."""
+
+    timestep: int
+    time: float
+    robot: int
+    method: str
+    mode: str
+    neighbours: str
+    map_error: float
+    map_rmse: float
+    pose_error: float
+    coverage: int
+    iterations: int
+    compute_ms: float
+    wait_ms: float
+    bytes_sent: int
+    bytes_recv: int
+    msgs_sent: int
+    msgs_recv: int
+    spurious: int
+    frame: int
+
+
+METRICS_COLUMNS: tuple[str, ...] = _Row._fields
+"""Header of metrics.csv: DESIGN.md's 17 columns, then ``spurious`` and ``frame``."""
+
+MAP_COLUMNS = ("x", "y", "sxx", "sxy", "syy")
+
+
+def _cell(v: object) -> str:
+    """A CSV cell: floats with 9 significant digits, NaN as an empty cell."""
+    if isinstance(v, float):
+        return "" if math.isnan(v) else f"{v:.9g}"
+    return str(v)
+
+
+def _tum_line(t: float, pose: np.ndarray) -> str:
+    """``t x y z qx qy qz qw`` for a planar pose (x, y, yaw): z = 0, yaw-only quaternion."""
+    half = 0.5 * float(pose[2])
+    return (f"{t:.6f} {pose[0]:.6f} {pose[1]:.6f} 0.000000 "
+            f"0.000000 0.000000 {math.sin(half):.9f} {math.cos(half):.9f}\n")
+
+
+def _sort_tum(path: Path) -> None:
+    """Rewrite a TUM file with its lines in ascending time."""
+    lines = path.read_text().splitlines(keepends=True)
+    lines.sort(key=lambda line: float(line.split(maxsplit=1)[0]))
+    path.write_text("".join(lines))
+
+
+def _plain(o: object) -> object:
+    """JSON fallback for numpy values (anything else is written as its str)."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def _finite(x: float) -> float | None:
+    """A float for JSON: NaN becomes null."""
+    return None if math.isnan(x) else x
+
+
+def _mean_finite(values: list[float | None]) -> float | None:
+    """Mean of the values that are not None (None if there are none)."""
+    vals = [v for v in values if v is not None]
+    return sum(vals) / len(vals) if vals else None
+
+
+class Recorder:
+    """Writes one run's results folder from its WorldInfo, GroundTruth and Reports.
+
+    Feed it with ``on_world``, ``on_truth`` and ``on_report`` in any order, add events
+    with ``event``, finish with ``close`` (also on leaving a ``with`` block). Repeated
+    messages (a second WorldInfo, a second truth or report for the same timestep) are
+    ignored; a report from or in the frame of a robot the world does not know is counted
+    (``unknown_reports``) and logged as an ``unknown_robot`` event. Calls after ``close``
+    are ignored.
+    """
+
+    def __init__(self, out_dir: Path) -> None:
+        self.out_dir = Path(out_dir)
+        (self.out_dir / "trajectories").mkdir(parents=True, exist_ok=True)
+        (self.out_dir / "maps").mkdir(exist_ok=True)
+        self._metrics = (self.out_dir / "metrics.csv").open("w", newline="")
+        self._csv = csv.writer(self._metrics, lineterminator="\n")
+        self._csv.writerow(METRICS_COLUMNS)
+        self._metrics.flush()
+        self._events = (self.out_dir / "events.jsonl").open("w")
+        self._tum: dict[int, tuple[TextIO, TextIO]] = {}
+        self._tum_last: dict[int, float] = {}  # latest TUM time written per robot
+        self._tum_unsorted: set[int] = set()
+
+        self._info: WorldInfo | None = None
+        self._index: dict[int, int] = {}  # robot id -> its row in info.starts
+        self._truth: dict[int, GroundTruth] = {}  # timesteps still missing reports
+        self._truth_seen: set[int] = set()
+        self._pending: dict[int, dict[int, Report]] = {}  # t -> sender -> report
+        self._written: set[tuple[int, int]] = set()  # (robot, t) with a row
+        self._rows_at: Counter[int] = Counter()  # rows written per timestep
+        self._rows: dict[int, list[_Row]] = {}  # per robot, in writing order
+        self._final: dict[int, tuple[int, np.ndarray, Report]] = {}  # robot -> t, start, rep
+        self._links: set[tuple[int, int]] = set()  # radio links at the latest truth
+        self._clock: tuple[int, float] | None = None  # latest truth (timestep, time)
+        self._summary: dict[str, Any] | None = None
+        self.unknown_reports = 0
+        self.duplicates = 0
+
+    @property
+    def rows_written(self) -> int:
+        """Number of metrics rows written so far."""
+        return len(self._written)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_world(self, info: WorldInfo) -> None:
+        """Take the run's description; writes scenario.toml and maps/landmarks.csv."""
+        if self._summary is not None or self._info is not None:
+            return
+        self._info = info
+        self._index = {int(k): i for i, k in enumerate(info.robot_ids)}
+        (self.out_dir / "scenario.toml").write_text(info.scenario_toml)
+        with (self.out_dir / "maps" / "landmarks.csv").open("w", newline="") as f:
+            w = csv.writer(f, lineterminator="\n")
+            w.writerow(("x", "y"))
+            w.writerows([_cell(float(x)), _cell(float(y))] for x, y in info.landmarks)
+        pending, self._pending = self._pending, {}
+        for t in sorted(pending):
+            for rep in pending[t].values():
+                self._accept(rep)
+
+    def on_truth(self, gt: GroundTruth) -> None:
+        """Take the true state of one timestep; logs radio links that came or went."""
+        if self._summary is not None or gt.t in self._truth_seen:
+            return
+        self._truth_seen.add(gt.t)
+        self._truth[gt.t] = gt
+        if self._clock is None or gt.t > self._clock[0]:
+            self._clock = (gt.t, gt.time)
+            self._link_events(gt)
+        for rep in self._pending.pop(gt.t, {}).values():
+            self._accept(rep)
+
+    def on_report(self, rep: Report) -> None:
+        """Take one robot's report; logs the messages it says it rejected."""
+        if self._summary is not None:
+            return
+        if (rep.sender, rep.t) in self._written or rep.sender in self._pending.get(rep.t, {}):
+            self.duplicates += 1
+            self._write_event("duplicate", rep.time, rep.t, robot=rep.sender)
+            return
+        for text in rep.rejections:
+            peer, sep, reason = text.partition(": ")
+            fields: dict[str, Any] = ({"peer": int(peer) if peer.strip().isdigit() else peer,
+                                       "reason": reason} if sep else {"reason": text})
+            self._write_event("rejected", rep.time, rep.t, robot=rep.sender, **fields)
+        self._accept(rep)
+
+    def event(self, kind: str, *, time: float | None = None, timestep: int | None = None,
+              **fields: Any) -> None:
+        """Log an event to events.jsonl; ``time`` and ``timestep`` default to those of the
+        latest ground truth received (null before any)."""
+        if self._summary is not None:
+            return
+        if self._clock is not None:
+            timestep = self._clock[0] if timestep is None else timestep
+            time = self._clock[1] if time is None else time
+        self._write_event(kind, time, timestep, **fields)
+
+    # ------------------------------------------------------------------ output
+
+    def close(self, wall_s: float | None = None) -> dict[str, Any]:
+        """Write the final maps and summary.json, close every file; return the summary.
+
+        Calling it again returns the same summary and writes nothing.
+        """
+        if self._summary is not None:
+            return self._summary
+        self._summary = self._build_summary(wall_s)
+        for k, (_, start, rep) in self._final.items():
+            table = np.column_stack([points_to_world(start, rep.map_means),
+                                     covs_to_world(start, rep.map_covs)])
+            with (self.out_dir / "maps" / f"robot{k}.csv").open("w", newline="") as f:
+                w = csv.writer(f, lineterminator="\n")
+                w.writerow(MAP_COLUMNS)
+                w.writerows([_cell(float(v)) for v in line] for line in table)
+        (self.out_dir / "summary.json").write_text(
+            json.dumps(self._summary, indent=2, allow_nan=False) + "\n")
+        self._metrics.close()
+        self._events.close()
+        for files in self._tum.values():
+            for f in files:
+                f.close()
+        for k in self._tum_unsorted:
+            _sort_tum(self.out_dir / "trajectories" / f"robot{k}.est.tum")
+            _sort_tum(self.out_dir / "trajectories" / f"robot{k}.gt.tum")
+        return self._summary
+
+    # ------------------------------------------------------------------ internals
+
+    def _write_event(self, kind: str, time: float | None, timestep: int | None,
+                     **fields: Any) -> None:
+        record = {"time": time, "timestep": timestep, "kind": kind, **fields}
+        self._events.write(json.dumps(record, default=_plain) + "\n")
+        self._events.flush()
+
+    def _unknown(self, rep: Report, reason: str) -> None:
+        self.unknown_reports += 1
+        self._write_event("unknown_robot", rep.time, rep.t, robot=rep.sender, frame=rep.frame,
+                          reason=reason)
+
+    def _accept(self, rep: Report) -> None:
+        """Write the report's row if world info and truth are in, else keep it waiting."""
+        if self._info is not None:
+            if rep.sender not in self._index:
+                self._unknown(rep, f"robot {rep.sender} is not in the world")
+                return
+            if rep.frame not in self._index:
+                self._unknown(rep, f"frame {rep.frame} is not a robot of the world")
+                return
+        gt = self._truth.get(rep.t)
+        if self._info is None or gt is None:
+            self._pending.setdefault(rep.t, {})[rep.sender] = rep
+            return
+        where = np.flatnonzero(gt.robot_ids == rep.sender)
+        if not where.size:
+            self._unknown(rep, f"robot {rep.sender} is not in the ground truth")
+            return
+        self._write_row(self._info, gt, gt.poses[where[0]], rep)
+
+    def _write_row(self, info: WorldInfo, gt: GroundTruth, true_pose: np.ndarray,
+                   rep: Report) -> None:
+        k, t = rep.sender, rep.t
+        start = info.starts[self._index[rep.frame]]
+        pose = se2_to_world(start, rep.pose)
+        mm = map_metrics(points_to_world(start, rep.map_means), info.landmarks,
+                         info.match_gate)
+        row = _Row(
+            timestep=t, time=gt.time, robot=k, method=info.method, mode=rep.mode,
+            neighbours=";".join(str(int(j)) for j in rep.nbr_ids),
+            map_error=mm.mean_error, map_rmse=mm.rmse,
+            pose_error=float(position_error(pose, true_pose)), coverage=mm.coverage,
+            iterations=rep.iterations, compute_ms=rep.compute_ms, wait_ms=rep.wait_ms,
+            bytes_sent=rep.bytes_sent, bytes_recv=rep.bytes_recv, msgs_sent=rep.msgs_sent,
+            msgs_recv=rep.msgs_recv, spurious=mm.spurious, frame=rep.frame)
+        self._csv.writerow([_cell(v) for v in row])
+        self._metrics.flush()
+
+        est_f, gt_f = self._tum_files(k)
+        if gt.time < self._tum_last.get(k, -math.inf):
+            self._tum_unsorted.add(k)
+        self._tum_last[k] = max(gt.time, self._tum_last.get(k, -math.inf))
+        est_f.write(_tum_line(gt.time, pose))
+        gt_f.write(_tum_line(gt.time, true_pose))
+        est_f.flush()
+        gt_f.flush()
+
+        self._written.add((k, t))
+        self._rows.setdefault(k, []).append(row)
+        if k not in self._final or t > self._final[k][0]:
+            self._final[k] = (t, start, rep)
+        self._rows_at[t] += 1
+        if self._rows_at[t] >= len(self._index):
+            del self._truth[t]  # every robot has its row: the truth is no longer needed
+
+    def _tum_files(self, k: int) -> tuple[TextIO, TextIO]:
+        if k not in self._tum:
+            d = self.out_dir / "trajectories"
+            self._tum[k] = ((d / f"robot{k}.est.tum").open("w"),
+                            (d / f"robot{k}.gt.tum").open("w"))
+        return self._tum[k]
+
+    def _link_events(self, gt: GroundTruth) -> None:
+        """Log ``join``/``leave`` for links present now but not at the previous truth, and
+        the reverse (no links before the first truth)."""
+        strength = np.maximum(gt.links, gt.links.T)
+        a, b = np.nonzero(np.triu(strength > 0, k=1))
+        ids = gt.robot_ids
+        now: dict[tuple[int, int], float] = {}
+        for i, j in zip(a, b, strict=True):
+            pair = (int(min(ids[i], ids[j])), int(max(ids[i], ids[j])))
+            now[pair] = float(strength[i, j])
+        for pair in sorted(now.keys() - self._links):
+            self._write_event("join", gt.time, gt.t, robots=list(pair), strength=now[pair])
+        for pair in sorted(self._links - now.keys()):
+            self._write_event("leave", gt.time, gt.t, robots=list(pair))
+        self._links = set(now)
+
+    def _build_summary(self, wall_s: float | None) -> dict[str, Any]:
+        info = self._info  # rows exist only once the world info is in
+        n_landmarks = len(info.landmarks) if info is not None else 0
+        ids = [int(k) for k in info.robot_ids] if info is not None else []
+        robots: dict[str, dict[str, Any]] = {}
+        for k in sorted(set(ids) | self._rows.keys()):
+            rows = self._rows.get(k, [])
+            last = max(rows, key=lambda r: r.timestep) if rows else None
+            full = [r.timestep for r in rows if r.coverage == n_landmarks]
+            sent = sum(r.bytes_sent for r in rows)
+            recv = sum(r.bytes_recv for r in rows)
+            robots[str(k)] = {
+                "map_error_m": _finite(last.map_error) if last else None,
+                "map_rmse_m": _finite(last.map_rmse) if last else None,
+                "ate_rmse_m": _finite(ate_rmse(np.array([r.pose_error for r in rows]))),
+                "coverage": last.coverage if last else None,
+                "full_coverage_step": min(full) if full else None,
+                "compute_ms_median": statistics.median(r.compute_ms for r in rows)
+                if rows else None,
+                "wait_ms_median": statistics.median(r.wait_ms for r in rows) if rows else None,
+                "bytes_sent": sent,
+                "bytes_recv": recv,
+                "spurious": last.spurious if last else None,
+                "bytes_per_step": (sent + recv) / len(rows) if rows else None,
+            }
+        per = list(robots.values())
+        totals: dict[str, Any] = {
+            "map_error_m": _mean_finite([r["map_error_m"] for r in per]),
+            "map_rmse_m": _mean_finite([r["map_rmse_m"] for r in per]),
+            "ate_rmse_m": _mean_finite([r["ate_rmse_m"] for r in per]),
+            "coverage": _mean_finite([r["coverage"] for r in per]),
+            "bytes_sent": sum(r["bytes_sent"] for r in per),
+            "bytes_recv": sum(r["bytes_recv"] for r in per),
+            "steps": len(self._rows_at),
+            "rows": self.rows_written,
+            "unknown_reports": self.unknown_reports,
+            "duplicate_reports": self.duplicates,
+            "unmatched_reports": sum(len(v) for v in self._pending.values()),
+        }
+        if wall_s is not None:
+            totals["wall_s"] = float(wall_s)
+        return {
+            "method": info.method if info else None,
+            "iterations": info.iterations if info else None,
+            "seed": info.seed if info else None,
+            "steps": info.steps if info else None,
+            "robots": robots,
+            "totals": totals,
+        }

@@ -1,0 +1,39 @@
+"""`cslam sim`: the world and every agent in one process, in lock-step."""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+
+from cslam.driver import LocalNetwork
+from cslam.recorder import Recorder
+from world.scenario import Scenario
+from world.simulation import World
+
+
+def simulate(scenario: Scenario, out_dir: Path, *, run_id: str | None = None,
+             on_step: Callable[[int], None] | None = None) -> dict:
+    """Run a scenario to the end, writing the results folder; return the summary.
+
+    ``on_step`` is called with each finished timestep (for progress display). If the
+    run is interrupted, every finished timestep is already on disk and the summary is
+    still written.
+    """
+    run = run_id or uuid.uuid4().hex[:8]
+    world = World(scenario, run)
+    network = LocalNetwork([world.agent_config(k) for k in world.robot_ids])
+    started = time.perf_counter()
+    with Recorder(out_dir) as recorder:
+        recorder.on_world(world.info())
+        try:
+            while (ws := world.step()) is not None:
+                recorder.on_truth(ws.truth)
+                for rep in network.step(ws.sensor):
+                    recorder.on_report(rep)
+                if on_step is not None:
+                    on_step(ws.t)
+        finally:
+            summary = recorder.close(wall_s=time.perf_counter() - started)
+    return summary

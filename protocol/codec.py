@@ -1,0 +1,111 @@
+"""msgpack codec: a message is a map with the schema version, its kind and its fields;
+numpy arrays travel as ``[dtype, shape, raw bytes]``.
+
+``decode`` raises only ``ProtocolError``, whatever the bytes: too large (refused before
+any parsing), truncated, wrong version, unknown kind, missing or extra fields, wrong
+types, shapes or dtypes, non-finite numbers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import MISSING, fields
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from protocol.errors import ProtocolError
+from protocol.messages import MESSAGE_TYPES, Message
+from protocol.schema import SCHEMA_VERSION, WIRE_DTYPES, ArraySpec
+
+MAX_PAYLOAD_BYTES = 64 << 20
+_MAX_ELEMENTS = 1 << 28
+
+
+def _pack_array(a: np.ndarray) -> list[Any]:
+    a = np.ascontiguousarray(a)
+    data = memoryview(a).cast("B") if a.size else b""
+    return [a.dtype.str, list(a.shape), data]
+
+
+def encode(msg: Message) -> bytes:
+    """Serialise a (valid) message to bytes."""
+    body: dict[str, Any] = {"v": SCHEMA_VERSION, "kind": msg.KIND}
+    for f in fields(msg):
+        value = getattr(msg, f.name)
+        body[f.name] = _pack_array(value) if isinstance(value, np.ndarray) else value
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _unpack_array(name: str, raw: Any) -> np.ndarray:
+    if not (isinstance(raw, list) and len(raw) == 3):
+        raise ProtocolError(f"field {name!r}: expected [dtype, shape, bytes]")
+    dtype, shape, data = raw
+    if not isinstance(dtype, str) or dtype not in WIRE_DTYPES:
+        raise ProtocolError(f"field {name!r}: dtype {dtype!r} not allowed")
+    if not (isinstance(shape, list) and len(shape) <= 8
+            and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)):
+        raise ProtocolError(f"field {name!r}: bad shape {shape!r}")
+    if not isinstance(data, bytes):
+        raise ProtocolError(f"field {name!r}: data is not bytes")
+    count = 1
+    for n in shape:
+        count *= n
+        if count > _MAX_ELEMENTS:
+            raise ProtocolError(f"field {name!r}: array too large")
+    dt = np.dtype(dtype)
+    if len(data) != count * dt.itemsize:
+        raise ProtocolError(f"field {name!r}: {len(data)} bytes for shape {shape} of {dtype}")
+    arr = np.frombuffer(data, dtype=dt).reshape(shape)
+    if dt.kind == "b" and arr.size and not np.isin(arr.view(np.uint8), (0, 1)).all():
+        raise ProtocolError(f"field {name!r}: booleans must be 0 or 1")
+    return arr
+
+
+def decode(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD_BYTES,
+           expect: type | None = None) -> Message:
+    """Parse and validate one message. Arrays of the result are read-only views.
+
+    ``expect`` restricts the accepted message type.
+    """
+    size = len(payload)
+    if size > max_bytes:
+        raise ProtocolError(f"payload of {size} bytes exceeds the limit of {max_bytes}")
+    try:
+        body = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=max_bytes,
+                               max_str_len=max_bytes, max_array_len=1 << 20,
+                               max_map_len=1 << 10)
+    except Exception as err:  # msgpack raises many types for bad bytes
+        raise ProtocolError(f"not a msgpack message: {type(err).__name__}") from None
+    if not isinstance(body, dict):
+        raise ProtocolError("not a message map")
+    version = body.pop("v", None)
+    if version != SCHEMA_VERSION:
+        raise ProtocolError(f"schema version {version!r}, expected {SCHEMA_VERSION}")
+    kind = body.pop("kind", None)
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise ProtocolError(f"unknown message kind {kind!r}")
+    if expect is not None and cls is not expect:
+        raise ProtocolError(f"unexpected message kind {kind!r}")
+    names = {f.name: f for f in fields(cls)}
+    extra = set(body) - set(names)
+    if extra:
+        raise ProtocolError(f"unknown field {sorted(map(str, extra))[0]!r} in {kind}")
+    missing = [n for n, f in names.items()
+               if n not in body and f.default is MISSING and f.default_factory is MISSING]
+    if missing:
+        raise ProtocolError(f"missing field {missing[0]!r} in {kind}")
+    kwargs: dict[str, Any] = {}
+    for name, f in names.items():
+        if name not in body:
+            continue
+        raw = body[name]
+        kwargs[name] = _unpack_array(name, raw) if isinstance(f.metadata["spec"], ArraySpec) \
+            else raw
+    try:
+        return cls(**kwargs)
+    except ProtocolError:
+        raise
+    except Exception as err:  # validation of odd values must never escape as a crash
+        raise ProtocolError(f"invalid {kind}: {type(err).__name__}") from None

@@ -1,0 +1,268 @@
+"""The message types exchanged by the world, the agents and the recorder.
+
+Every message is a frozen dataclass validated when built (see ``protocol.schema``).
+Sender id 0 is the world; robots are 1..K. Angles are radians, distances metres,
+times seconds of simulated time. Particle covariances travel as full 2x2
+blocks; reported maps carry the three unique entries ``sxx, sxy, syy``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from protocol.errors import ProtocolError
+from protocol.schema import array, scalar, strings, validate
+
+WORLD_ID = 0
+METHODS = ("single", "no-consensus", "weight", "posterior")
+ASSOCIATIONS = ("known", "unknown")
+MOTION_MODELS = ("bicycle", "unicycle")
+RESAMPLERS = ("systematic", "stratified")
+MODES = ("single", "multi")
+
+F64 = ("<f8",)
+FLOAT = ("<f8", "<f4")
+I32 = ("<i4",)
+I64 = ("<i8",)
+
+
+def _sym_pd(name: str, sxx: np.ndarray, sxy: np.ndarray, syy: np.ndarray) -> None:
+    """Reject covariance entries that are not symmetric positive definite."""
+    if not ((sxx > 0).all() and (syy > 0).all() and (sxx * syy - sxy * sxy > 0).all()):
+        raise ProtocolError(f"field {name!r}: a covariance is not positive definite")
+
+
+def _unique_ids(name: str, ids: np.ndarray) -> None:
+    if ids.size and (np.unique(ids).size != ids.size or (ids < 0).any()):
+        raise ProtocolError(f"field {name!r}: ids must be unique and non-negative")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class AgentConfig:
+    """Everything an agent needs to know about its run (published by the world)."""
+
+    KIND: ClassVar[str] = "config"
+    run: str = scalar(str)
+    sender: int = scalar(int, low=0, high=0)
+    robot: int = scalar(int, low=1, high=1 << 20)
+    seed: int = scalar(int, low=0, high=(1 << 63) - 1)
+    method: str = scalar(str, choices=METHODS)
+    iterations: int = scalar(int, low=1, high=1000)
+    tolerance: float = scalar(float, low=0.0)
+    particles: int = scalar(int, low=1, high=100_000)
+    resample_ess: float = scalar(float, low=0.0, high=1.0)
+    resampler: str = scalar(str, choices=RESAMPLERS)
+    association: str = scalar(str, choices=ASSOCIATIONS)
+    motion_model: str = scalar(str, choices=MOTION_MODELS)
+    wheelbase: float = scalar(float, low=1e-6)
+    sigma_v: float = scalar(float, low=0.0)
+    sigma_turn: float = scalar(float, low=0.0)  # steering angle (bicycle) or turn rate (unicycle)
+    sensor_range: float = scalar(float, low=1e-6)
+    sensor_fov: float = scalar(float, low=1e-6, high=6.2832)
+    sigma_range: float = scalar(float, low=1e-9)
+    sigma_bearing: float = scalar(float, low=1e-9)
+    detect_sigma_range: float = scalar(float, low=1e-9)
+    detect_sigma_bearing: float = scalar(float, low=1e-9)
+    detect_sigma_heading: float = scalar(float, low=1e-9)
+    gate_known: float = scalar(float, low=0.0)  # chi-square, 2 dof: associate below this
+    gate_new: float = scalar(float, low=0.0)  # chi-square, 2 dof: new landmark above this
+    map_gate: float = scalar(float, low=0.0)  # chi-square, 2 dof: global data association
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if self.gate_new < self.gate_known:
+            raise ProtocolError("field 'gate_new': must not be below gate_known")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class SensorData:
+    """One robot's data for one timestep: the controls since the last timestep (noisy,
+    as the robot's odometry reports them), its landmark observations, its detections of
+    other robots and its current radio neighbours."""
+
+    KIND: ClassVar[str] = "sense"
+    run: str = scalar(str)
+    sender: int = scalar(int, low=0, high=0)
+    robot: int = scalar(int, low=1, high=1 << 20)
+    t: int = scalar(int, low=0)
+    time: float = scalar(float, low=0.0)
+    dts: np.ndarray = array(*F64, shape=("S",))  # duration of each control step
+    controls: np.ndarray = array(*F64, shape=("S", 2))  # (v, steer) or (v, turn rate)
+    obs: np.ndarray = array(*F64, shape=("Z", 2))  # range, bearing
+    obs_ids: np.ndarray = array(*I32, shape=("Z",))  # true landmark id, or -1 if unknown
+    det_ids: np.ndarray = array(*I32, shape=("D",))  # detected robot
+    det: np.ndarray = array(*F64, shape=("D", 3))  # range, bearing, relative heading
+    det_has_heading: np.ndarray = array("|b1", shape=("D",))
+    nbr_ids: np.ndarray = array(*I32, shape=("J",))
+    nbr_strength: np.ndarray = array(*F64, shape=("J",))
+    final: bool = scalar(bool)  # the last timestep of the run
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if (self.dts < 0).any():
+            raise ProtocolError("field 'dts': negative duration")
+        if (self.obs[:, 0] < 0).any() or (self.det[:, 0] < 0).any():
+            raise ProtocolError("field 'obs': negative range")
+        _unique_ids("nbr_ids", self.nbr_ids)
+        if (self.nbr_ids == self.robot).any() or (self.det_ids == self.robot).any():
+            raise ProtocolError("field 'nbr_ids': a robot cannot be its own neighbour")
+        if ((self.nbr_strength <= 0) | (self.nbr_strength > 1)).any():
+            raise ProtocolError("field 'nbr_strength': must be in (0, 1]")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ConsensusMsg:
+    """A robot's state for iteration ``iteration`` of the consensus at timestep ``t``.
+
+    The particle set is in the sender's current frame (``frame``: the robot id whose
+    local frame it is). ``change`` is the sender's largest state change at its previous
+    iteration (-1 before the first). The detections are the sender's of this timestep;
+    the frame table lists transforms the sender knows: frame ``frame_from[i]``
+    expressed in frame ``frame_to[i]`` is ``frame_T[i]``.
+    """
+
+    KIND: ClassVar[str] = "consensus"
+    run: str = scalar(str)
+    sender: int = scalar(int, low=1, high=1 << 20)
+    t: int = scalar(int, low=0)
+    iteration: int = scalar(int, low=1, high=1000)
+    frame: int = scalar(int, low=1, high=1 << 20)
+    degree: int = scalar(int, low=0, high=1 << 20)  # sender's radio neighbour count
+    change: float = scalar(float, low=-1.0)
+    log_w: np.ndarray = array(*F64, shape=("N",))
+    poses: np.ndarray = array(*F64, shape=("N", 3))
+    means: np.ndarray = array(*FLOAT, shape=("N", "M", 2))
+    covs: np.ndarray = array(*FLOAT, shape=("N", "M", 2, 2))
+    labels: np.ndarray = array(*I64, shape=("N", "M"))  # -1: empty slot
+    counts: np.ndarray = array("<i2", shape=("N", "M"))  # existence evidence
+    det_ids: np.ndarray = array(*I32, shape=("D",))
+    det: np.ndarray = array(*F64, shape=("D", 3))
+    det_has_heading: np.ndarray = array("|b1", shape=("D",))
+    frame_from: np.ndarray = array(*I32, shape=("F",))
+    frame_to: np.ndarray = array(*I32, shape=("F",))
+    frame_T: np.ndarray = array(*F64, shape=("F", 3))
+
+    def __post_init__(self) -> None:
+        dims = validate(self)
+        if dims["N"] == 0:
+            raise ProtocolError("field 'log_w': empty particle set")
+        c = self.covs[self.labels >= 0]
+        if not np.allclose(c[:, 0, 1], c[:, 1, 0], rtol=1e-6, atol=1e-12):
+            raise ProtocolError("field 'covs': a covariance is not symmetric")
+        _sym_pd("covs", c[:, 0, 0], c[:, 0, 1], c[:, 1, 1])
+        if (self.labels < -1).any():
+            raise ProtocolError("field 'labels': labels are -1 or non-negative")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ConsensusDone:
+    """The sender has stopped iterating at timestep ``t`` after ``iteration`` updates;
+    its neighbours keep using the last state it sent."""
+
+    KIND: ClassVar[str] = "done"
+    run: str = scalar(str)
+    sender: int = scalar(int, low=1, high=1 << 20)
+    t: int = scalar(int, low=0)
+    iteration: int = scalar(int, low=0, high=1000)
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Report:
+    """A robot's per-timestep report: its estimate and what the timestep cost.
+
+    Pose and map are the best particle's, in frame ``frame``; ``transform`` is the
+    robot's own start frame expressed in ``frame``. Byte and message counts cover the
+    robot-to-robot (consensus) traffic of this timestep; ``peer_*`` split them per peer.
+    """
+
+    KIND: ClassVar[str] = "report"
+    run: str = scalar(str)
+    sender: int = scalar(int, low=1, high=1 << 20)
+    t: int = scalar(int, low=0)
+    time: float = scalar(float, low=0.0)
+    mode: str = scalar(str, choices=MODES)
+    frame: int = scalar(int, low=1, high=1 << 20)
+    transform: np.ndarray = array(*F64, shape=(3,))
+    pose: np.ndarray = array(*F64, shape=(3,))
+    map_means: np.ndarray = array(*F64, shape=("M", 2))
+    map_covs: np.ndarray = array(*F64, shape=("M", 3))
+    map_labels: np.ndarray = array(*I64, shape=("M",))
+    nbr_ids: np.ndarray = array(*I32, shape=("J",))
+    nbr_types: np.ndarray = array("|i1", shape=("J",))  # 1 mutual, 2 one-way, 3 radio only
+    nbr_strength: np.ndarray = array(*F64, shape=("J",))
+    iterations: int = scalar(int, low=0, high=1000)
+    compute_ms: float = scalar(float, low=0.0)
+    wait_ms: float = scalar(float, low=0.0)
+    bytes_sent: int = scalar(int, low=0)
+    bytes_recv: int = scalar(int, low=0)
+    msgs_sent: int = scalar(int, low=0)
+    msgs_recv: int = scalar(int, low=0)
+    peer_ids: np.ndarray = array(*I32, shape=("P",))
+    peer_bytes_sent: np.ndarray = array(*I64, shape=("P",))
+    peer_bytes_recv: np.ndarray = array(*I64, shape=("P",))
+    rejected: int = scalar(int, low=0)
+    rejections: tuple[str, ...] = strings()  # "sender: reason" per rejected message
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class GroundTruth:
+    """The true state at timestep ``t``, for the recorder only (never sent to agents).
+
+    ``links[a, b]`` is the signal strength between robots ``robot_ids[a]`` and
+    ``robot_ids[b]`` (0: no link); ``detects[a, b]`` is true when a detects b."""
+
+    KIND: ClassVar[str] = "truth"
+    run: str = scalar(str)
+    sender: int = scalar(int, low=0, high=0)
+    t: int = scalar(int, low=0)
+    time: float = scalar(float, low=0.0)
+    robot_ids: np.ndarray = array(*I32, shape=("K",))
+    poses: np.ndarray = array(*F64, shape=("K", 3))
+    links: np.ndarray = array(*F64, shape=("K", "K"))
+    detects: np.ndarray = array("|b1", shape=("K", "K"))
+    final: bool = scalar(bool)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        _unique_ids("robot_ids", self.robot_ids)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class WorldInfo:
+    """The run as the world resolved it: true starts and landmarks, for the recorder."""
+
+    KIND: ClassVar[str] = "world"
+    run: str = scalar(str)
+    sender: int = scalar(int, low=0, high=0)
+    scenario: str = scalar(str)  # name
+    scenario_toml: str = scalar(str)  # the resolved scenario file
+    method: str = scalar(str, choices=METHODS)
+    iterations: int = scalar(int, low=1, high=1000)
+    seed: int = scalar(int, low=0)
+    steps: int = scalar(int, low=1)
+    robot_ids: np.ndarray = array(*I32, shape=("K",))
+    starts: np.ndarray = array(*F64, shape=("K", 3))
+    landmarks: np.ndarray = array(*F64, shape=("L", 2))
+    match_gate: float = scalar(float, low=0.0)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        _unique_ids("robot_ids", self.robot_ids)
+
+
+MESSAGE_TYPES: dict[str, type] = {
+    cls.KIND: cls
+    for cls in (AgentConfig, SensorData, ConsensusMsg, ConsensusDone, Report, GroundTruth,
+                WorldInfo)
+}
+Message = (AgentConfig | SensorData | ConsensusMsg | ConsensusDone | Report | GroundTruth
+           | WorldInfo)

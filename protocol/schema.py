@@ -1,0 +1,143 @@
+"""Declarative message schemas: field specs, and validation of a built message.
+
+Every message is a frozen, slotted dataclass whose fields carry a spec in their metadata.
+Validation runs when a message is built (locally or by the decoder), so a message that
+exists is a valid message. Array shapes are written with symbolic dimensions ("N", "M")
+that must agree across the fields of one message.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from protocol.errors import ProtocolError
+
+SCHEMA_VERSION = 1
+
+# dtype strings allowed on the wire: little-endian, fixed width, no objects.
+WIRE_DTYPES = frozenset({"<f8", "<f4", "<i8", "<i4", "<i2", "|i1", "|u1", "|b1"})
+
+
+@dataclass(frozen=True, slots=True)
+class ArraySpec:
+    """Allowed dtypes and shape of one array field; shape entries are ints or dim names."""
+
+    dtypes: tuple[str, ...]
+    shape: tuple[int | str, ...]
+    finite: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class ScalarSpec:
+    """Type and bounds of one scalar field."""
+
+    kind: type
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] | None = None
+
+
+def array(*dtypes: str, shape: tuple[int | str, ...], finite: bool = True) -> Any:
+    """A dataclass field holding a numpy array of one of ``dtypes`` and ``shape``."""
+    for dt in dtypes:
+        assert dt in WIRE_DTYPES, dt
+    return field(metadata={"spec": ArraySpec(tuple(dtypes), shape, finite)})
+
+
+def scalar(kind: type, *, low: float | None = None, high: float | None = None,
+           choices: tuple[str, ...] | None = None, default: Any = None) -> Any:
+    """A dataclass field holding an int, float, bool or str with optional bounds."""
+    meta = {"spec": ScalarSpec(kind, low, high, choices)}
+    if default is None:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def strings(default: tuple[str, ...] = ()) -> Any:
+    """A dataclass field holding a tuple of strings."""
+    return field(default=default, metadata={"spec": ScalarSpec(tuple)})
+
+
+def _check_scalar(name: str, value: Any, spec: ScalarSpec) -> Any:
+    kind = spec.kind
+    if kind is tuple:
+        if isinstance(value, list):
+            value = tuple(value)
+        if not isinstance(value, tuple) or not all(isinstance(s, str) for s in value):
+            raise ProtocolError(f"field {name!r}: expected a list of strings")
+        return value
+    if kind is bool:
+        if not isinstance(value, bool | np.bool_):
+            raise ProtocolError(f"field {name!r}: expected bool, got {type(value).__name__}")
+        return bool(value)
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise ProtocolError(f"field {name!r}: expected int, got {type(value).__name__}")
+        value = int(value)
+    elif kind is float:
+        if isinstance(value, bool) or not isinstance(value, float | int | np.floating | np.integer):
+            raise ProtocolError(f"field {name!r}: expected float, got {type(value).__name__}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ProtocolError(f"field {name!r}: not a finite number")
+    elif kind is str:
+        if not isinstance(value, str):
+            raise ProtocolError(f"field {name!r}: expected str, got {type(value).__name__}")
+        if spec.choices is not None and value not in spec.choices:
+            raise ProtocolError(f"field {name!r}: {value!r} is not one of {spec.choices}")
+        if len(value) > 1 << 20:
+            raise ProtocolError(f"field {name!r}: string too long")
+        return value
+    if spec.low is not None and value < spec.low:
+        raise ProtocolError(f"field {name!r}: {value} is below {spec.low}")
+    if spec.high is not None and value > spec.high:
+        raise ProtocolError(f"field {name!r}: {value} is above {spec.high}")
+    return value
+
+
+def _check_array(name: str, value: Any, spec: ArraySpec, dims: dict[str, int]) -> np.ndarray:
+    if not isinstance(value, np.ndarray):
+        raise ProtocolError(f"field {name!r}: expected an array, got {type(value).__name__}")
+    if value.dtype.str not in spec.dtypes:
+        raise ProtocolError(f"field {name!r}: dtype {value.dtype.str} not in {spec.dtypes}")
+    if value.ndim != len(spec.shape):
+        raise ProtocolError(f"field {name!r}: expected {len(spec.shape)} dimensions, got "
+                            f"shape {value.shape}")
+    for axis, (want, got) in enumerate(zip(spec.shape, value.shape, strict=True)):
+        if isinstance(want, int):
+            if got != want:
+                raise ProtocolError(f"field {name!r}: axis {axis} has size {got}, expected {want}")
+        elif dims.setdefault(want, got) != got:
+            raise ProtocolError(f"field {name!r}: dimension {want} is {got} here but "
+                                f"{dims[want]} elsewhere")
+    if spec.finite and value.dtype.kind == "f" and not np.isfinite(value).all():
+        raise ProtocolError(f"field {name!r}: contains NaN or infinity")
+    return value
+
+
+def validate(msg: Any) -> dict[str, int]:
+    """Check every field of a message against its spec; return the bound dimensions.
+
+    Scalars are normalised in place (ints given for floats become floats). Raises
+    ``ProtocolError`` naming the first bad field.
+    """
+    dims: dict[str, int] = {}
+    for f in fields(msg):
+        spec = f.metadata.get("spec")
+        value = getattr(msg, f.name)
+        if isinstance(spec, ArraySpec):
+            _check_array(f.name, value, spec, dims)
+        elif isinstance(spec, ScalarSpec):
+            clean = _check_scalar(f.name, value, spec)
+            if clean is not value:
+                object.__setattr__(msg, f.name, clean)
+    return dims
+
+
+def field_specs(cls: type) -> dict[str, ArraySpec | ScalarSpec]:
+    """The spec of every field of a message class, by field name."""
+    return {f.name: f.metadata["spec"] for f in fields(cls)}

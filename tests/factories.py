@@ -1,0 +1,67 @@
+"""Builders of valid messages and particle sets for tests."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agents.particles import ParticleSet
+from agents.se2 import wrap_angle
+from protocol import AgentConfig, ConsensusMsg, SensorData
+
+I32 = np.int32
+
+
+def agent_config(**overrides: object) -> AgentConfig:
+    fields: dict[str, object] = dict(
+        run="test", sender=0, robot=1, seed=1, method="posterior", iterations=5,
+        tolerance=1e-3, particles=25, resample_ess=0.5, resampler="systematic",
+        association="unknown", motion_model="bicycle", wheelbase=4.0, sigma_v=1.0,
+        sigma_turn=np.deg2rad(10), sensor_range=30.0, sensor_fov=2 * np.pi - 1e-3,
+        sigma_range=1.0, sigma_bearing=np.deg2rad(10), detect_sigma_range=0.5,
+        detect_sigma_bearing=np.deg2rad(2), detect_sigma_heading=np.deg2rad(5),
+        gate_known=9.21, gate_new=13.82, map_gate=9.21)
+    fields.update(overrides)
+    return AgentConfig(**fields)  # type: ignore[arg-type]
+
+
+def sensor_data(robot: int = 1, t: int = 1, n_obs: int = 3, nbrs: tuple[int, ...] = (),
+                **overrides: object) -> SensorData:
+    rng = np.random.default_rng(t)
+    fields: dict[str, object] = dict(
+        run="test", sender=0, robot=robot, t=t, time=0.2 * t, dts=np.full(8, 0.025),
+        controls=np.tile([3.0, 0.0], (8, 1)),
+        obs=np.column_stack([rng.uniform(1, 30, n_obs), rng.uniform(-3, 3, n_obs)]),
+        obs_ids=np.full(n_obs, -1, I32), det_ids=np.zeros(0, I32), det=np.zeros((0, 3)),
+        det_has_heading=np.zeros(0, bool), nbr_ids=np.array(nbrs, I32),
+        nbr_strength=np.full(len(nbrs), 0.5), final=False)
+    fields.update(overrides)
+    return SensorData(**fields)  # type: ignore[arg-type]
+
+
+def random_particles(n: int = 5, m: int = 4, seed: int = 0, labels: np.ndarray | None = None
+                     ) -> ParticleSet:
+    """A particle set with ``m`` landmarks per particle, random but valid."""
+    rng = np.random.default_rng(seed)
+    ps = ParticleSet.empty(n, capacity=m)
+    ps.poses = rng.normal(0, 3, (n, 3))
+    ps.poses[:, 2] = wrap_angle(ps.poses[:, 2])
+    ps.log_w = rng.normal(0, 1, n)
+    ps.normalise()
+    ps.means = rng.uniform(-20, 20, (n, m, 2))
+    A = rng.normal(0, 1, (n, m, 2, 2))
+    ps.covs = A @ np.swapaxes(A, -1, -2) + 0.5 * np.eye(2)
+    ps.labels = np.tile(np.arange(m, dtype=np.int64), (n, 1)) if labels is None else labels
+    ps.counts = np.ones((n, m), np.int16)
+    return ps
+
+
+def consensus_msg(ps: ParticleSet, sender: int = 2, t: int = 1, iteration: int = 1,
+                  **overrides: object) -> ConsensusMsg:
+    fields: dict[str, object] = dict(
+        run="test", sender=sender, t=t, iteration=iteration, frame=sender, degree=1,
+        change=-1.0, log_w=ps.log_w, poses=ps.poses, means=ps.means, covs=ps.covs,
+        labels=ps.labels, counts=ps.counts, det_ids=np.zeros(0, I32), det=np.zeros((0, 3)),
+        det_has_heading=np.zeros(0, bool), frame_from=np.zeros(0, I32),
+        frame_to=np.zeros(0, I32), frame_T=np.zeros((0, 3)))
+    fields.update(overrides)
+    return ConsensusMsg(**fields)  # type: ignore[arg-type]

@@ -1,0 +1,202 @@
+"""Consensus: Metropolis averaging, pairing, label alignment, fusion without double
+counting, fixed points of both methods, and global data association."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from agents.consensus import (
+    NeighbourView,
+    add_missing_landmarks,
+    align_labels,
+    cross_log_likelihood,
+    fuse_landmarks,
+    metropolis_weights,
+    pose_covariance,
+    posterior_consensus_poses,
+    posterior_consensus_weights,
+    rank_pairing,
+    state_change,
+    weight_consensus_weights,
+)
+from agents.global_association import duplicate_slots, match_maps, relabel, unify
+from agents.particles import ParticleSet
+from tests.factories import random_particles
+
+
+def view_of(mine: ParticleSet, theirs: ParticleSet, weight: float, robot: int = 2,
+            pose_of_me: np.ndarray | None = None) -> NeighbourView:
+    pair = rank_pairing(mine.log_w, theirs.log_w)
+    return NeighbourView(robot, weight, theirs.log_w, theirs.poses, theirs.means, theirs.covs,
+                         theirs.labels, theirs.counts, pair,
+                         align_labels(mine.labels, theirs.labels[pair]), pose_of_me)
+
+
+def random_connected_graph(rng: np.random.Generator, n: int, p: float) -> np.ndarray:
+    while True:
+        A = np.triu(rng.random((n, n)) < p, 1)
+        A = A | A.T
+        reach = np.eye(n, dtype=bool)[0]
+        for _ in range(n):
+            reach = reach | (A[reach].any(0))
+        if reach.all():
+            return A
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(2, 12), st.floats(0.1, 0.9), st.integers(0, 10_000))
+def test_metropolis_averaging_converges_to_the_true_average(n: int, p: float,
+                                                            seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    A = random_connected_graph(rng, n, p)
+    deg = A.sum(1)
+    W = np.zeros((n, n))
+    for k in range(n):
+        nb = np.nonzero(A[k])[0]
+        W[k, k], W[k, nb] = metropolis_weights(int(deg[k]), deg[nb])
+    np.testing.assert_allclose(W, W.T)  # symmetric, so doubly stochastic
+    np.testing.assert_allclose(W.sum(1), 1.0)
+    x = rng.normal(0, 10, n)
+    target = x.mean()
+    for _ in range(3000):
+        x = W @ x
+    np.testing.assert_allclose(x, target, atol=1e-6)
+
+
+def test_rank_pairing_pairs_by_weight_order() -> None:
+    mine = np.log(np.array([0.1, 0.5, 0.4]))
+    theirs = np.log(np.array([0.7, 0.1, 0.2]))
+    np.testing.assert_array_equal(rank_pairing(mine, theirs), [1, 0, 2])
+    # Different counts: rank quantiles.
+    assert rank_pairing(np.zeros(4), np.log(np.array([0.2, 0.8]))).tolist() == [1, 1, 0, 0]
+
+
+def test_align_labels_matches_a_naive_search() -> None:
+    rng = np.random.default_rng(7)
+    a = rng.choice(np.r_[-1, np.arange(30)], (6, 12))
+    b = rng.choice(np.r_[-1, np.arange(30)], (6, 9))
+    a, b = [np.where(duplicate_slots(x), -1, x) for x in (a, b)]
+    got = align_labels(a, b)
+    for i in range(6):
+        for c in range(12):
+            hits = np.nonzero((b[i] == a[i, c]) & (a[i, c] >= 0))[0]
+            assert got[i, c] == (hits[0] if hits.size else -1)
+
+
+def test_identical_sets_are_a_fixed_point_of_both_methods() -> None:
+    ps = random_particles(8, 5, seed=3)
+    twin = ps.copy()
+    self_w, ws = metropolis_weights(2, np.array([2, 2]))
+    views = [view_of(ps, twin, ws[0], 2), view_of(ps, twin, ws[1], 3)]
+    np.testing.assert_allclose(cross_log_likelihood(ps, views[0]), 0.0)
+    np.testing.assert_allclose(weight_consensus_weights(ps, views, self_w), ps.log_w)
+    np.testing.assert_allclose(posterior_consensus_weights(ps, views, self_w), ps.log_w)
+    np.testing.assert_allclose(posterior_consensus_poses(ps, views, self_w), ps.poses)
+    before = ps.copy()
+    fuse_landmarks(ps, views, self_w)
+    assert add_missing_landmarks(ps, views) == 0
+    assert state_change(before, ps) < 1e-9
+
+
+def test_repeated_fusion_never_beats_fusing_once() -> None:
+    """Two robots holding the same landmark: information-form averaging reaches its
+    value at once and then stays; naive repeated Kalman fusion would keep shrinking."""
+    a, b = random_particles(4, 3, seed=1), random_particles(4, 3, seed=2)
+    b.log_w = a.log_w.copy()
+
+    def iterate(times: int) -> ParticleSet:
+        x, y = a.copy(), b.copy()
+        for _ in range(times):
+            self_w, ws = metropolis_weights(1, np.array([1]))
+            vx, vy = view_of(x, y, ws[0]), view_of(y, x, ws[0])
+            x2, y2 = x.copy(), y.copy()
+            fuse_landmarks(x2, [vx], self_w)
+            fuse_landmarks(y2, [vy], self_w)
+            x, y = x2, y2
+        return x
+
+    once, many = iterate(1), iterate(20)
+    independent = np.linalg.inv(np.linalg.inv(a.covs) + np.linalg.inv(b.covs))
+    for i in range(4):
+        for m in range(3):
+            # 20 iterations: not more certain than one, nor than independent fusion.
+            assert np.linalg.eigvalsh(many.covs[i, m] - once.covs[i, m]).min() > -1e-9
+            assert np.linalg.eigvalsh(many.covs[i, m] - independent[i, m]).min() > -1e-9
+            assert (np.linalg.eigvalsh(many.covs[i, m]) > 0).all()
+
+
+def test_fusion_averages_information_and_keeps_unshared_landmarks() -> None:
+    a = random_particles(2, 2, seed=4)
+    b = random_particles(2, 2, seed=5, labels=np.array([[0, 7], [0, 7]]))
+    b.log_w = a.log_w.copy()
+    self_w, ws = metropolis_weights(1, np.array([1]))
+    v = view_of(a, b, ws[0])
+    before = a.copy()
+    fuse_landmarks(a, [v], self_w)
+    for i in range(2):
+        j = v.pair[i]
+        Y = 0.5 * (np.linalg.inv(before.covs[i, 0]) + np.linalg.inv(b.covs[j, 0]))
+        y = 0.5 * (np.linalg.solve(before.covs[i, 0], before.means[i, 0])
+                   + np.linalg.solve(b.covs[j, 0], b.means[j, 0]))
+        np.testing.assert_allclose(a.covs[i, 0], np.linalg.inv(Y))
+        np.testing.assert_allclose(a.means[i, 0], np.linalg.solve(Y, y))
+        # Label 1 is ours alone: untouched.
+        np.testing.assert_allclose(a.means[i, 1], before.means[i, 1])
+    assert add_missing_landmarks(a, [v]) == 2
+    assert (np.sort(a.labels[:, :3], axis=1) == [0, 1, 7]).all()
+
+
+def test_weight_consensus_favours_particles_that_agree_with_the_neighbour() -> None:
+    a = random_particles(2, 1, seed=6)
+    a.log_w = np.log(np.array([0.5, 0.5]))
+    a.means[:, 0] = [[0.0, 0.0], [5.0, 0.0]]
+    a.covs[:] = np.eye(2)
+    b = a.copy()
+    b.means[:, 0] = [[0.0, 0.0], [0.0, 0.0]]
+    self_w, ws = metropolis_weights(1, np.array([1]))
+    w = np.exp(weight_consensus_weights(a, [view_of(a, b, ws[0])], self_w))
+    assert w[0] > 0.7 and w.sum() == pytest.approx(1.0)
+
+
+def test_posterior_pose_consensus_weighs_the_neighbours_estimate_by_its_uncertainty() -> None:
+    a = random_particles(3, 1, seed=8)
+    own = pose_covariance(a.poses, a.weights())
+    offset = np.array([1.0, -2.0, 0.2])
+    self_w, ws = metropolis_weights(1, np.array([1]))
+    # As certain as we are: the plain average.
+    v = view_of(a, a, ws[0], pose_of_me=a.poses + offset)
+    v.pose_of_me_cov = own
+    np.testing.assert_allclose(posterior_consensus_poses(a, [v], self_w), a.poses + offset / 2)
+    # Far less certain: hardly moves us.
+    v.pose_of_me_cov = own * 1e4
+    moved = posterior_consensus_poses(a, [v], self_w) - a.poses
+    assert np.abs(moved).max() < 1e-3 * np.abs(offset).max()
+    # No detection: no move.
+    v.pose_of_me = None
+    np.testing.assert_allclose(posterior_consensus_poses(a, [v], self_w), a.poses)
+
+
+def test_match_maps_pairs_nearby_landmarks_one_to_one() -> None:
+    means_a = np.array([[0.0, 0.0], [10.0, 0.0], [50.0, 50.0]])
+    means_b = np.array([[0.3, 0.1], [10.2, -0.1], [10.4, 0.2], [-30.0, 0.0]])
+    covs_a, covs_b = np.tile(np.eye(2) * 0.1, (3, 1, 1)), np.tile(np.eye(2) * 0.1, (4, 1, 1))
+    pairs = match_maps(means_a, covs_a, np.array([1, 2, 3]), means_b, covs_b,
+                       np.array([11, 12, 13, 14]), gate=9.21)
+    assert sorted(map(tuple, pairs.tolist())) == [(1, 11), (2, 12)]
+    # Labels already shared are not matched again.
+    pairs = match_maps(means_a, covs_a, np.array([1, 2, 3]), means_b, covs_b,
+                       np.array([1, 12, 13, 14]), gate=9.21)
+    assert pairs.tolist() == [[2, 12]]
+
+
+def test_unify_takes_the_smaller_label_and_drops_duplicates() -> None:
+    ps = random_particles(2, 3, labels=np.array([[5, 9, 4], [9, 5, -1]]))
+    dropped = unify(ps, np.array([[9, 4]]))  # our 9 is their 4
+    assert dropped == 1  # particle 0 now held label 4 twice
+    assert sorted(ps.labels[0, :2].tolist()) == [4, 5] and ps.labels[0, 2] == -1
+    assert sorted(ps.labels[1, :2].tolist()) == [4, 5]
+    np.testing.assert_array_equal(relabel(np.array([1, 2, 3]), np.array([3]), np.array([0])),
+                                  [1, 2, 0])

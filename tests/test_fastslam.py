@@ -1,0 +1,225 @@
+"""FastSLAM 1.0 building blocks against hand-computed values and naive loops."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.fastslam import (
+    FilterParams,
+    associate_unknown,
+    ekf_update,
+    init_landmarks,
+    inv2,
+    observation_model,
+    observe,
+    predict,
+    resample_if_needed,
+)
+from agents.particles import ParticleSet, find_slots, mint_labels
+from agents.resampling import effective_sample_size, stratified, systematic
+from tests.factories import agent_config, random_particles
+
+
+def params(**overrides: object) -> FilterParams:
+    return FilterParams.from_config(agent_config(**overrides))
+
+
+def test_bicycle_prediction_by_hand() -> None:
+    p = params(sigma_v=0.0, sigma_turn=0.0)
+    pose = np.array([[1.0, 2.0, 0.5]])
+    v, g, dt = 3.0, 0.2, 0.025
+    out = predict(pose, np.array([dt, dt]), np.array([[v, g], [v, g]]), p,
+                  np.random.default_rng(0))
+    x, y, th = 1.0, 2.0, 0.5
+    for _ in range(2):  # (37)
+        x, y, th = (x + v * dt * np.cos(g + th), y + v * dt * np.sin(g + th),
+                    th + v * dt * np.sin(g) / 4.0)
+    np.testing.assert_allclose(out[0], [x, y, th], atol=1e-12)
+
+
+def test_unicycle_prediction_by_hand() -> None:
+    p = params(sigma_v=0.0, sigma_turn=0.0, motion_model="unicycle")
+    out = predict(np.zeros((1, 3)), np.array([0.5, 0.5]), np.array([[2.0, 1.0], [2.0, 1.0]]),
+                  p, np.random.default_rng(0))
+    np.testing.assert_allclose(out[0], [1 + np.cos(0.5), np.sin(0.5), 1.0], atol=1e-12)
+
+
+def test_prediction_noise_has_the_configured_spread() -> None:
+    p = params(sigma_v=1.0, sigma_turn=0.0)
+    out = predict(np.zeros((20000, 3)), np.array([0.1]), np.array([[3.0, 0.0]]), p,
+                  np.random.default_rng(1))
+    assert out[:, 0].mean() == pytest.approx(0.3, abs=0.01)
+    assert out[:, 0].std() == pytest.approx(0.1, rel=0.05)
+    assert predict(out, np.zeros(0), np.zeros((0, 2)), p, np.random.default_rng(1)) is out
+
+
+def test_observation_model_by_hand_and_jacobian_numerically() -> None:
+    R = np.diag([1.0, 0.01])
+    pose = np.array([1.0, 1.0, np.pi / 2])
+    m = np.array([4.0, 5.0])
+    zhat, H, S = observation_model(pose, m, np.eye(2) * 0.5, R)
+    np.testing.assert_allclose(zhat, [5.0, np.arctan2(4, 3) - np.pi / 2])
+    eps = 1e-6
+    for k in range(2):
+        dm = np.zeros(2)
+        dm[k] = eps
+        zp, _, _ = observation_model(pose, m + dm, np.eye(2), R)
+        zm, _, _ = observation_model(pose, m - dm, np.eye(2), R)
+        np.testing.assert_allclose((zp - zm) / (2 * eps), H[:, k], atol=1e-6)
+    np.testing.assert_allclose(S, H @ (0.5 * np.eye(2)) @ H.T + R)
+
+
+def test_bearing_wraps_at_pi() -> None:
+    R = np.eye(2)
+    zhat, _, _ = observation_model(np.array([0.0, 0.0, np.pi - 0.1]),
+                                   np.array([-10.0, -1.0]), np.eye(2), R)
+    assert -np.pi <= zhat[1] < np.pi
+    assert zhat[1] == pytest.approx(np.arctan2(-1, -10) - np.pi + 0.1 + 2 * np.pi)
+
+
+def test_init_landmarks_inverts_the_observation_model() -> None:
+    rng = np.random.default_rng(2)
+    poses = rng.normal(0, 5, (10, 3))
+    z = np.column_stack([rng.uniform(1, 30, 10), rng.uniform(-3, 3, 10)])
+    R = np.diag([1.0, 0.03])
+    means, covs = init_landmarks(poses, z, R)
+    zhat, H, _ = observation_model(poses, means, covs, R)
+    np.testing.assert_allclose(zhat, z, atol=1e-9)
+    # Sigma = G R G^T with G = H^-1.
+    Hinv, _ = inv2(H)
+    np.testing.assert_allclose(covs, Hinv @ R @ np.swapaxes(Hinv, -1, -2), atol=1e-9)
+
+
+def test_ekf_update_is_consistent_and_shrinks_covariance() -> None:
+    rng = np.random.default_rng(3)
+    R = np.diag([1.0, np.deg2rad(10) ** 2])
+    poses = np.zeros((50, 3))
+    means = rng.uniform(5, 20, (50, 2))
+    covs = np.tile(np.diag([4.0, 9.0]), (50, 1, 1))
+    zhat, _, S = observation_model(poses, means, covs, R)
+    new_m, new_c, ll = ekf_update(poses, means, covs, zhat, R)
+    np.testing.assert_allclose(new_m, means, atol=1e-12)  # zero innovation
+    assert (np.linalg.eigvalsh(covs - new_c) > -1e-12).all()
+    assert (np.linalg.eigvalsh(new_c) > 0).all()
+    np.testing.assert_allclose(new_c, np.swapaxes(new_c, -1, -2))
+    np.testing.assert_allclose(ll, -0.5 * np.log(np.linalg.det(2 * np.pi * S)))
+
+
+def test_systematic_and_stratified_resampling() -> None:
+    rng = np.random.default_rng(4)
+    heavy = np.zeros(20)
+    heavy[10] = 1.0
+    for draw in (systematic, stratified):
+        assert (draw(heavy, rng) == 10).all()
+    w = rng.dirichlet(np.ones(20))
+    counts = np.bincount(systematic(w, rng), minlength=20)
+    # Systematic resampling keeps each count within one of N w.
+    assert (np.abs(counts - 20 * w) < 1 + 1e-9).all()
+    assert effective_sample_size(np.full(20, 0.05)) == pytest.approx(20)
+    assert effective_sample_size(heavy) == pytest.approx(1)
+
+
+def test_resampling_happens_only_below_the_ess_threshold() -> None:
+    p = params(resample_ess=0.5)
+    ps = random_particles(10, 2)
+    ps.log_w = np.full(10, -np.log(10))
+    assert not resample_if_needed(ps, p, np.random.default_rng(0))
+    ps.log_w = np.log(np.r_[0.91, np.full(9, 0.01)])
+    assert resample_if_needed(ps, p, np.random.default_rng(0))
+    np.testing.assert_allclose(ps.weights(), 0.1)
+
+
+def test_insert_fills_free_slots_and_grows() -> None:
+    ps = ParticleSet.empty(3, capacity=2)
+    rows = np.array([0, 0, 0, 2])
+    ps.insert(rows, np.arange(8.0).reshape(4, 2), np.tile(np.eye(2), (4, 1, 1)),
+              np.array([5, 6, 7, 8]))
+    assert ps.capacity >= 3
+    np.testing.assert_array_equal(ps.labels[0, :3], [5, 6, 7])
+    assert ps.labels[2, 0] == 8 and (ps.labels[1] == -1).all()
+    np.testing.assert_array_equal(ps.n_used, [3, 0, 1])
+    ps.delete(ps.labels == 6)
+    np.testing.assert_array_equal(ps.labels[0, :2], [5, 7])
+    np.testing.assert_array_equal(ps.means[0, 1], [4.0, 5.0])
+    assert ps.width == 2
+
+
+def test_find_slots() -> None:
+    labels = np.array([[3, 1, -1], [1, 7, 3]])
+    np.testing.assert_array_equal(find_slots(labels, np.array([1, 3, 9])),
+                                  [[1, 0, -1], [0, 2, -1]])
+
+
+def test_minted_labels_are_distinct_from_known_ids() -> None:
+    labels = mint_labels(2, 5, np.arange(3))
+    assert (labels > 2**32).all() and np.unique(labels).size == 3
+    assert mint_labels(3, 5, np.arange(1))[0] != labels[0]
+
+
+def _naive_observe_known(ps: ParticleSet, obs: np.ndarray, ids: np.ndarray,
+                         p: FilterParams) -> ParticleSet:
+    out = ps.copy()
+    for i in range(ps.n):
+        for z, lid in zip(obs, ids, strict=True):
+            slot = np.nonzero(out.labels[i] == lid)[0]
+            if slot.size == 0:
+                m, c = init_landmarks(out.poses[i:i + 1], z[None], p.R)
+                out.insert(np.array([i]), m, c, np.array([lid]))
+                continue
+            s = slot[0]
+            m, c, ll = ekf_update(out.poses[i:i + 1], out.means[i, s][None],
+                                  out.covs[i, s][None], z[None], p.R)
+            out.means[i, s], out.covs[i, s] = m[0], c[0]
+            out.log_w[i] += ll[0]
+    out.normalise()
+    return out
+
+
+def test_vectorised_known_observation_matches_a_per_particle_loop() -> None:
+    p = params(association="known")
+    rng = np.random.default_rng(6)
+    ps = random_particles(6, 4)
+    obs = np.column_stack([rng.uniform(2, 20, 5), rng.uniform(-2, 2, 5)])
+    ids = np.array([2, 0, 9, 3, 11], np.int32)
+    expect = _naive_observe_known(ps, obs, ids, p)
+    observe(ps, obs, ids, p, robot=1, t=1)
+    np.testing.assert_allclose(ps.log_w, expect.log_w)
+    for name in ("poses", "means", "covs", "labels"):
+        np.testing.assert_allclose(getattr(ps, name)[:, :6], getattr(expect, name)[:, :6],
+                                   err_msg=name)
+
+
+def test_unknown_association_by_maximum_likelihood_with_gates() -> None:
+    p = params(sigma_range=0.2, sigma_bearing=np.deg2rad(1))
+    ps = ParticleSet.empty(2, capacity=4)
+    ps.insert(np.array([0, 0, 1, 1]), np.array([[10.0, 0], [0, 10], [10, 0], [0, 10]]),
+              np.tile(np.eye(2) * 0.01, (4, 1, 1)), np.array([100, 101, 100, 101]))
+    ps.poses[1] = [0.0, 0.0, np.pi / 2]  # particle 1 looks the other way
+    obs = np.array([[10.0, 0.0],  # landmark at (10, 0) for particle 0
+                    [10.05, 0.0],  # same place again: at most one may take it
+                    [10.0, np.pi / 4],  # nothing there: new
+                    [10.0, 0.06]])  # between the gates of (10, 0): ambiguous
+    a = associate_unknown(ps, obs, p)
+    assert a.slot[0, 0] == 0 and a.slot[0, 1] == -1 and not a.new[0, 1]
+    assert a.new[0, 2] and a.slot[0, 2] == -1
+    assert a.slot[0, 3] == -1 and not a.new[0, 3]
+    # Particle 1 (heading pi/2) sees (0, 10) at bearing 0.
+    assert a.slot[1, 0] == 1
+
+
+def test_unknown_observation_creates_shared_labels_and_prunes_unseen() -> None:
+    p = params(sigma_range=0.2, sigma_bearing=np.deg2rad(1))
+    ps = ParticleSet.empty(3)
+    obs = np.array([[10.0, 0.0], [5.0, 1.0]])
+    observe(ps, obs, np.full(2, -1, np.int32), p, robot=2, t=7)
+    # Every particle made the same two landmarks, with the same minted labels.
+    assert (ps.labels[:, :2] == mint_labels(2, 7, np.arange(2))).all()
+    # Seen again: updated, not duplicated.
+    observe(ps, obs, np.full(2, -1, np.int32), p, robot=2, t=8)
+    assert (ps.n_used == 2).all()
+    # Not seen although in view: counted down and removed.
+    for t in range(9, 13):
+        observe(ps, obs[:1], np.full(1, -1, np.int32), p, robot=2, t=t)
+    assert (ps.n_used == 1).all()
+    assert (ps.labels[:, 0] == mint_labels(2, 7, np.array([0]))).all()

@@ -1,0 +1,173 @@
+"""The codec round-trips every message and rejects bad bytes with a reason."""
+
+from __future__ import annotations
+
+import contextlib
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from protocol import ConsensusMsg, ProtocolError, SensorData, decode, encode
+from protocol.schema import SCHEMA_VERSION
+from tests.factories import agent_config, consensus_msg, random_particles, sensor_data
+
+
+def _body(payload: bytes) -> dict:
+    return msgpack.unpackb(payload, raw=False)
+
+
+def _pack(body: dict) -> bytes:
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def test_round_trip_keeps_every_field() -> None:
+    msg = consensus_msg(random_particles(4, 3), det_ids=np.array([3], np.int32),
+                        det=np.array([[5.0, 0.1, -0.2]]), det_has_heading=np.array([True]))
+    back = decode(encode(msg))
+    assert isinstance(back, ConsensusMsg)
+    for name in ("log_w", "poses", "means", "covs", "labels", "counts", "det", "det_ids"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(msg, name))
+        assert getattr(back, name).dtype == getattr(msg, name).dtype
+    assert (back.sender, back.t, back.iteration, back.frame) == (2, 1, 1, 2)
+    cfg = agent_config()
+    assert decode(encode(cfg)).gate_new == cfg.gate_new
+
+
+def test_encoded_particle_set_is_close_to_raw_array_bytes() -> None:
+    msg = consensus_msg(random_particles(25, 100))
+    raw = sum(getattr(msg, f).nbytes for f in ("log_w", "poses", "means", "covs", "labels",
+                                                "counts"))
+    assert len(encode(msg)) <= 1.05 * raw
+
+
+@pytest.mark.parametrize("cut", [1, 10, 100, 1000])
+def test_truncated_payload_is_rejected(cut: int) -> None:
+    payload = encode(sensor_data())
+    with pytest.raises(ProtocolError):
+        decode(payload[:-cut])
+
+
+def test_wrong_version_is_rejected() -> None:
+    body = _body(encode(sensor_data()))
+    body["v"] = SCHEMA_VERSION + 1
+    with pytest.raises(ProtocolError, match="schema version"):
+        decode(_pack(body))
+
+
+def test_wrong_shape_is_rejected() -> None:
+    body = _body(encode(sensor_data(n_obs=3)))
+    body["obs_ids"] = ["<i4", [2], np.zeros(2, np.int32).tobytes()]
+    with pytest.raises(ProtocolError, match="dimension Z"):
+        decode(_pack(body))
+    body = _body(encode(sensor_data(n_obs=3)))
+    body["obs"] = ["<f8", [3, 3], np.zeros(9).tobytes()]
+    with pytest.raises(ProtocolError, match="'obs'"):
+        decode(_pack(body))
+
+
+def test_byte_count_must_match_shape() -> None:
+    body = _body(encode(sensor_data(n_obs=3)))
+    body["obs"] = ["<f8", [3, 2], np.zeros(5).tobytes()]
+    with pytest.raises(ProtocolError, match="bytes for shape"):
+        decode(_pack(body))
+
+
+def test_nan_is_rejected() -> None:
+    ps = random_particles(3, 2)
+    ps.means[1, 1, 0] = np.nan
+    payload = encode(consensus_msg(random_particles(3, 2)))
+    body = _body(payload)
+    body["means"] = ["<f8", [3, 2, 2], ps.means.tobytes()]
+    with pytest.raises(ProtocolError, match="NaN"):
+        decode(_pack(body))
+    body = _body(encode(sensor_data()))
+    body["time"] = float("inf")
+    with pytest.raises(ProtocolError, match="finite"):
+        decode(_pack(body))
+
+
+def test_oversized_payload_is_refused_before_parsing() -> None:
+    payload = encode(sensor_data())
+    with pytest.raises(ProtocolError, match="exceeds the limit"):
+        decode(payload, max_bytes=len(payload) - 1)
+    # Not even valid msgpack: refused on size alone.
+    with pytest.raises(ProtocolError, match="exceeds the limit"):
+        decode(b"\xc1" * 100, max_bytes=10)
+
+
+@pytest.mark.parametrize("field,value,reason", [
+    ("t", -1, "below"),
+    ("t", True, "expected int"),
+    ("time", "soon", "expected float"),
+    ("run", 3, "expected str"),
+    ("final", 1, "expected bool"),
+    ("extra", 1, "unknown field"),
+])
+def test_wrong_scalar_types_are_rejected(field: str, value: object, reason: str) -> None:
+    body = _body(encode(sensor_data()))
+    body[field] = value
+    with pytest.raises(ProtocolError, match=reason):
+        decode(_pack(body))
+
+
+def test_missing_field_and_unknown_kind_are_rejected() -> None:
+    body = _body(encode(sensor_data()))
+    del body["obs"]
+    with pytest.raises(ProtocolError, match="missing field 'obs'"):
+        decode(_pack(body))
+    body = _body(encode(sensor_data()))
+    body["kind"] = "gossip"
+    with pytest.raises(ProtocolError, match="unknown message kind"):
+        decode(_pack(body))
+    with pytest.raises(ProtocolError, match="unexpected message kind"):
+        decode(encode(sensor_data()), expect=ConsensusMsg)
+
+
+def test_disallowed_dtype_is_rejected() -> None:
+    body = _body(encode(sensor_data()))
+    body["obs_ids"] = ["|O", [3], b"\0" * 24]
+    with pytest.raises(ProtocolError, match="dtype"):
+        decode(_pack(body))
+    body["obs_ids"] = ["<f8", [3], np.zeros(3).tobytes()]
+    with pytest.raises(ProtocolError, match="dtype"):
+        decode(_pack(body))
+
+
+def test_covariance_must_be_positive_definite() -> None:
+    ps = random_particles(2, 2)
+    ps.covs[0, 1] = [[1.0, 2.0], [2.0, 1.0]]
+    with pytest.raises(ProtocolError, match="positive definite"):
+        consensus_msg(ps)
+    ps = random_particles(2, 2)
+    ps.covs[0, 1] = [[1.0, 0.5], [0.0, 1.0]]
+    with pytest.raises(ProtocolError, match="symmetric"):
+        consensus_msg(ps)
+
+
+def test_semantic_checks_on_sensor_data() -> None:
+    with pytest.raises(ProtocolError, match="own neighbour"):
+        sensor_data(robot=2, nbrs=(2,))
+    with pytest.raises(ProtocolError, match="nbr_strength"):
+        sensor_data(nbrs=(2,), nbr_strength=np.array([1.5]))
+    assert isinstance(sensor_data(nbrs=(2, 3)), SensorData)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=2000))
+def test_garbage_only_ever_raises_protocol_error(data: bytes) -> None:
+    with contextlib.suppress(ProtocolError):
+        decode(data)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_mutated_valid_messages_only_raise_protocol_error(data: st.DataObject) -> None:
+    payload = bytearray(encode(consensus_msg(random_particles(3, 2))))
+    for _ in range(data.draw(st.integers(1, 5))):
+        i = data.draw(st.integers(0, len(payload) - 1))
+        payload[i] = data.draw(st.integers(0, 255))
+    with contextlib.suppress(ProtocolError):
+        decode(bytes(payload))

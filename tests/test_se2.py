@@ -1,0 +1,164 @@
+"""SE(2) algebra and frame transforms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from agents.frames import FrameTable, align_points, transform_from_detections
+from agents.se2 import (
+    compose,
+    inverse,
+    mean_pose,
+    pose_from_detection,
+    relative,
+    transform_covs,
+    transform_points,
+    wrap_angle,
+)
+
+coords = st.floats(-100, 100, allow_nan=False)
+angles = st.floats(-10, 10, allow_nan=False)
+poses = st.tuples(coords, coords, angles).map(np.array)
+
+
+def close_pose(a: np.ndarray, b: np.ndarray, tol: float = 1e-9) -> bool:
+    return bool(np.allclose(a[..., :2], b[..., :2], atol=tol)
+                and np.allclose(wrap_angle(a[..., 2] - b[..., 2]), 0, atol=tol))
+
+
+def test_wrap_angle_range_and_boundaries() -> None:
+    assert wrap_angle(np.pi) == pytest.approx(-np.pi)
+    assert wrap_angle(-np.pi) == pytest.approx(-np.pi)
+    assert wrap_angle(3 * np.pi / 2) == pytest.approx(-np.pi / 2)
+    assert wrap_angle(-3 * np.pi / 2) == pytest.approx(np.pi / 2)
+    assert wrap_angle(np.pi - 1e-12) == pytest.approx(np.pi - 1e-12)
+    a = np.linspace(-20, 20, 1001)
+    w = wrap_angle(a)
+    assert ((w >= -np.pi) & (w < np.pi)).all()
+    np.testing.assert_allclose(np.sin(w), np.sin(a), atol=1e-12)
+
+
+def test_compose_by_hand() -> None:
+    a = np.array([1.0, 2.0, np.pi / 2])
+    b = np.array([3.0, 0.0, np.pi / 2])
+    np.testing.assert_allclose(compose(a, b), [1.0, 5.0, -np.pi], atol=1e-12)
+
+
+@given(poses, poses)
+def test_relative_undoes_compose(a: np.ndarray, b: np.ndarray) -> None:
+    assert close_pose(relative(a, compose(a, b)), b, 1e-6)
+
+
+@given(poses)
+def test_inverse_composes_to_identity(a: np.ndarray) -> None:
+    assert close_pose(compose(a, inverse(a)), np.zeros(3), 1e-6)
+    assert close_pose(compose(inverse(a), a), np.zeros(3), 1e-6)
+
+
+@given(poses, poses, poses)
+def test_compose_is_associative(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> None:
+    assert close_pose(compose(compose(a, b), c), compose(a, compose(b, c)), 1e-6)
+
+
+@given(poses, arrays(float, (4, 2), elements=coords))
+def test_transform_points_agrees_with_compose(T: np.ndarray, pts: np.ndarray) -> None:
+    as_poses = np.column_stack([pts, np.zeros(4)])
+    np.testing.assert_allclose(transform_points(T, pts), compose(T, as_poses)[:, :2],
+                               atol=1e-6)
+
+
+def test_transform_covs_rotates() -> None:
+    c = np.diag([4.0, 1.0])
+    out = transform_covs(np.array([0.0, 0.0, np.pi / 2]), c)
+    np.testing.assert_allclose(out, np.diag([1.0, 4.0]), atol=1e-12)
+
+
+def test_batch_shapes_broadcast() -> None:
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(5, 3)), rng.normal(size=(5, 3))
+    batch = compose(a, b)
+    for i in range(5):
+        np.testing.assert_allclose(batch[i], compose(a[i], b[i]))
+    assert compose(a[0], b).shape == (5, 3)
+
+
+def test_mean_pose_wraps_heading() -> None:
+    p = np.array([[0.0, 0.0, np.pi - 0.1], [2.0, 0.0, -np.pi + 0.1]])
+    m = mean_pose(p, np.array([0.5, 0.5]))
+    assert m[0] == pytest.approx(1.0)
+    assert abs(wrap_angle(m[2] - np.pi)) < 1e-9
+
+
+def _detect(a: np.ndarray, b: np.ndarray, rng: np.random.Generator | None,
+            sigma: tuple[float, float, float] = (0.5, np.deg2rad(2), np.deg2rad(5))
+            ) -> np.ndarray:
+    """What a detector at true pose a measures of a robot at b (range, bearing, heading)."""
+    d = b[:2] - a[:2]
+    z = np.array([np.hypot(*d), wrap_angle(np.arctan2(d[1], d[0]) - a[2]),
+                  wrap_angle(b[2] - a[2])])
+    if rng is not None:
+        z = z + rng.normal(0, 1, 3) * np.array(sigma)
+    return z
+
+
+def test_transform_from_a_noise_free_detection_is_exact() -> None:
+    start_a, start_b = np.array([10.0, 5.0, 0.3]), np.array([40.0, 30.0, -2.0])
+    true_a, true_b = np.array([20.0, 20.0, 1.0]), np.array([30.0, 25.0, -0.5])
+    # Each robot's estimate of itself, in its own start frame.
+    est_a, est_b = relative(start_a, true_a), relative(start_b, true_b)
+    truth = relative(start_a, start_b)  # b's frame expressed in a's
+    for mine, theirs in [(True, False), (False, True), (True, True)]:
+        T = transform_from_detections(
+            est_a, est_b, _detect(true_a, true_b, None) if mine else None,
+            _detect(true_b, true_a, None) if theirs else None)
+        assert T is not None and close_pose(T, truth, 1e-9)
+    assert transform_from_detections(est_a, est_b, None, None) is None
+
+
+def test_transform_from_a_simulated_mutual_detection_is_within_noise() -> None:
+    rng = np.random.default_rng(11)
+    start_a, start_b = np.array([0.0, 0.0, 0.0]), np.array([50.0, 10.0, 2.5])
+    true_a, true_b = np.array([20.0, 20.0, 0.4]), np.array([35.0, 28.0, -2.9])
+    est_a, est_b = relative(start_a, true_a), relative(start_b, true_b)
+    truth = relative(start_a, start_b)
+    errs = []
+    for _ in range(200):
+        T = transform_from_detections(est_a, est_b, _detect(true_a, true_b, rng),
+                                      _detect(true_b, true_a, rng))
+        assert T is not None
+        errs.append(np.r_[T[:2] - truth[:2], wrap_angle(T[2] - truth[2])])
+    errs = np.array(errs)
+    # Unbiased, and the heading error is the average of two 5-degree measurements.
+    assert np.abs(errs.mean(0)[:2]).max() < 0.5
+    assert errs[:, 2].std() == pytest.approx(np.deg2rad(5) / np.sqrt(2), rel=0.2)
+
+
+def test_pose_from_detection() -> None:
+    np.testing.assert_allclose(pose_from_detection(np.array([2.0, np.pi / 2, 0.5])),
+                               [0.0, 2.0, 0.5], atol=1e-12)
+
+
+def test_frame_table_chains_and_inverts() -> None:
+    t = FrameTable()
+    T32, T21 = np.array([5.0, 0.0, 0.5]), np.array([-3.0, 2.0, -1.0])
+    t.add(3, 2, T32)
+    t.add(2, 1, T21)
+    assert close_pose(t.find(3, 1), compose(T21, T32))
+    assert close_pose(t.find(1, 3), inverse(compose(T21, T32)))
+    assert t.find(3, 4) is None
+    other = FrameTable()
+    frm, to, Ts = t.arrays()
+    other.merge(frm, to, Ts)
+    assert close_pose(other.find(3, 1), compose(T21, T32))
+
+
+def test_align_points_recovers_transform() -> None:
+    rng = np.random.default_rng(5)
+    src = rng.uniform(-20, 20, (10, 2))
+    T = np.array([3.0, -4.0, 0.7])
+    dst = transform_points(T, src)
+    assert close_pose(align_points(src, dst, np.ones(10)), T, 1e-9)

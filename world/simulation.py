@@ -1,0 +1,210 @@
+"""The ground-truth simulation: one ``World.step()`` per observation timestep.
+
+Timestep 0 is the initial state (no controls, observations at time 0); every later
+timestep applies ``period / dt`` control steps, then senses. The run ends after
+``steps`` timesteps or once every robot has finished its loops, whichever comes
+first; that last timestep is marked ``final``.
+
+Random streams, one ``numpy.random.Generator`` each, come from
+``SeedSequence(seed, spawn_key=(robot_id, stream))`` with the streams below (drawn
+landmarks use spawn key ``(0,)``, see ``world.scenario.landmark_rng``): one seed gives
+one output, and one robot's noise does not depend on the other robots.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.messages import WORLD_ID, AgentConfig, GroundTruth, SensorData, WorldInfo
+from world.motion import Controller, Drive, Pose, Route, drive, wrap
+from world.radio import cut_mask, link_strengths
+from world.scenario import Scenario, ScenarioError, dump_scenario
+from world.sensors import add_noise, in_view, polar, robot_detections
+
+CONTROL_NOISE, OBSERVATION_NOISE, DETECTION_NOISE, SHUFFLE = range(4)
+
+
+@dataclass(frozen=True, eq=False)
+class WorldStep:
+    """Everything the world produces at timestep ``t``: each robot's own sensor data
+    (for its agent) and the ground truth (for the recorder only)."""
+
+    t: int
+    time: float
+    sensor: dict[int, SensorData]
+    truth: GroundTruth
+    final: bool
+
+
+def _rngs(seed: int, robot: int) -> list[np.random.Generator]:
+    return [np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(robot, s)))
+            for s in (CONTROL_NOISE, OBSERVATION_NOISE, DETECTION_NOISE, SHUFFLE)]
+
+
+class World:
+    """The simulated world of a scenario, stepped one observation timestep at a time."""
+
+    def __init__(self, scenario: Scenario, run: str) -> None:
+        if scenario.motion.model != "bicycle":
+            raise ScenarioError(f"{scenario.name}: [motion] model: the simulator drives "
+                                f"bicycles; {scenario.motion.model!r} is for recorded data")
+        self.scenario = scenario
+        self.run = run
+        robots = sorted(scenario.robots, key=lambda r: r.id)
+        self.robot_ids: list[int] = [r.id for r in robots]
+        self._ids = np.array(self.robot_ids, dtype=np.int32)
+        starts = [Pose(r.start[0], r.start[1], wrap(r.start[2])) for r in robots]
+        self._starts = np.array(starts, dtype=float)
+        self._routes = [Route.closed(p, r.waypoints, r.loops)
+                        for p, r in zip(starts, robots, strict=True)]
+        self._states = [Drive(p) for p in starts]
+        self._landmarks = np.array(scenario.world.landmarks, dtype=float).reshape(-1, 2)
+        m = scenario.motion
+        self._controller = Controller(m.speed, m.dt, m.wheelbase,
+                                      math.radians(m.max_steer_deg),
+                                      math.radians(m.steer_rate_deg) * m.dt)
+        self._substeps = round(scenario.sensor.period / m.dt)
+        self._rngs = {r: _rngs(scenario.seed, r) for r in self.robot_ids}
+        self._control_sigma = np.array([m.sigma_v, np.deg2rad(m.sigma_steer_deg)])
+        s, d = scenario.sensor, scenario.detect
+        self._obs_sigma = np.array([s.sigma_range, np.deg2rad(s.sigma_bearing_deg)])
+        self._det_sigma = np.array([d.sigma_range, np.deg2rad(d.sigma_bearing_deg),
+                                    np.deg2rad(d.sigma_heading_deg)])
+        self._live_pairs: set[frozenset[int]] = set()
+        self._live_isolated: set[int] = set()
+        self._t = 0
+        self._done = False
+
+    # --- what the world tells the others ---------------------------------------------
+
+    def info(self) -> WorldInfo:
+        """The run as resolved, with true starts and landmarks (for the recorder)."""
+        s = self.scenario
+        return WorldInfo(run=self.run, sender=WORLD_ID, scenario=s.name,
+                         scenario_toml=dump_scenario(s), method=s.consensus.method,
+                         iterations=s.consensus.iterations, seed=s.seed, steps=s.steps,
+                         robot_ids=self._ids.copy(), starts=self._starts.copy(),
+                         landmarks=self._landmarks.copy(),
+                         match_gate=s.evaluation.match_gate)
+
+    def agent_config(self, robot: int) -> AgentConfig:
+        """The configuration of robot ``robot``'s agent; angles in radians.
+
+        Raises ``ValueError`` for an unknown robot and ``ScenarioError`` when a noise
+        the agents' filter divides by is zero."""
+        self._require(robot)
+        s = self.scenario
+        for where, value in (("[sensor] sigma_range", s.sensor.sigma_range),
+                             ("[sensor] sigma_bearing_deg", s.sensor.sigma_bearing_deg),
+                             ("[detect] sigma_range", s.detect.sigma_range),
+                             ("[detect] sigma_bearing_deg", s.detect.sigma_bearing_deg),
+                             ("[detect] sigma_heading_deg", s.detect.sigma_heading_deg)):
+            if value <= 0:
+                raise ScenarioError(f"{s.name}: {where}: the agents' filter needs a noise "
+                                    f"> 0, got {value:g}")
+        return AgentConfig(
+            run=self.run, sender=WORLD_ID, robot=robot, seed=s.seed,
+            method=s.consensus.method, iterations=s.consensus.iterations,
+            tolerance=s.consensus.tolerance, particles=s.filter.particles,
+            resample_ess=s.filter.resample_ess, resampler=s.filter.resampler,
+            association=s.association, motion_model=s.motion.model,
+            wheelbase=s.motion.wheelbase, sigma_v=s.motion.sigma_v,
+            sigma_turn=float(self._control_sigma[1]), sensor_range=s.sensor.max_range,
+            sensor_fov=float(np.deg2rad(s.sensor.fov_deg)),
+            sigma_range=s.sensor.sigma_range, sigma_bearing=float(self._obs_sigma[1]),
+            detect_sigma_range=s.detect.sigma_range,
+            detect_sigma_bearing=float(self._det_sigma[1]),
+            detect_sigma_heading=float(self._det_sigma[2]),
+            gate_known=s.filter.gate_known, gate_new=s.filter.gate_new,
+            map_gate=s.consensus.map_gate)
+
+    # --- link drops ----------------------------------------------------------------------
+
+    def _require(self, robot: int) -> None:
+        """Raise ``ValueError`` unless ``robot`` is one of the scenario's robots."""
+        if robot not in self.robot_ids:
+            known = ", ".join(map(str, self.robot_ids))
+            raise ValueError(f"no robot {robot} in scenario {self.scenario.name!r} "
+                             f"(robots: {known})")
+
+    def set_drop(self, a: int, b: int | None, active: bool) -> None:
+        """Cut (``active``) or restore a live link drop: the link a-b, or with ``b``
+        None every link of a. Scheduled drops of the scenario apply regardless."""
+        self._require(a)
+        if b is None:
+            (self._live_isolated.add if active else self._live_isolated.discard)(a)
+            return
+        self._require(b)
+        if a == b:
+            raise ValueError(f"a link joins two robots, got {a} and {b}")
+        pair = frozenset((a, b))
+        (self._live_pairs.add if active else self._live_pairs.discard)(pair)
+
+    def _cuts(self, time: float) -> np.ndarray:
+        """Links cut at ``time``, shape (K, K) bool."""
+        scheduled = [d.link for d in self.scenario.drops if d.start <= time < d.end]
+        live = [tuple(p) for p in self._live_pairs] + [(a,) for a in self._live_isolated]
+        return cut_mask(self.robot_ids, scheduled + live)
+
+    # --- stepping ------------------------------------------------------------------------
+
+    def step(self) -> WorldStep | None:
+        """The next timestep, or None once the final one has been produced."""
+        if self._done:
+            return None
+        t, s = self._t, self.scenario
+        time = t * s.sensor.period
+        n = self._substeps if t > 0 else 0
+        moved = [drive(state, route, self._controller, n)
+                 for state, route in zip(self._states, self._routes, strict=True)]
+        self._states = [state for state, _ in moved]
+        controls = [c for _, c in moved]
+        poses = np.array([state.pose for state in self._states], dtype=float)
+        final = t == s.steps - 1 or all(state.finished(route) for state, route
+                                        in zip(self._states, self._routes, strict=True))
+
+        links = np.where(self._cuts(time), 0.0, link_strengths(poses, s.radio.range))
+        detects, det = robot_detections(poses, s.detect.max_range,
+                                        np.deg2rad(s.detect.fov_deg))
+        z = polar(poses, self._landmarks)
+        seen = in_view(z, s.sensor.max_range, np.deg2rad(s.sensor.fov_deg))
+        sensor = {robot: self._sense(robot, t, time, controls[k], z[k], seen[k],
+                                     det[k], detects[k], links[k], final)
+                  for k, robot in enumerate(self.robot_ids)}
+        truth = GroundTruth(run=self.run, sender=WORLD_ID, t=t, time=time,
+                            robot_ids=self._ids.copy(), poses=poses.copy(), links=links,
+                            detects=detects, final=final)
+        self._t, self._done = t + 1, final
+        return WorldStep(t=t, time=time, sensor=sensor, truth=truth, final=final)
+
+    def _sense(self, robot: int, t: int, time: float, controls: np.ndarray,
+               z: np.ndarray, seen: np.ndarray, det: np.ndarray, detects: np.ndarray,
+               links: np.ndarray, final: bool) -> SensorData:
+        """Robot ``robot``'s noisy data for one timestep.
+
+        controls : shape (S, 2) true (v, steer); z : shape (L, 2) true range-bearing to
+        every landmark, seen : shape (L,) which it sees; det : shape (K, 3) true
+        detection measurements of every robot, detects : shape (K,) which it sees;
+        links : shape (K,) its signal strengths.
+        """
+        rng_control, rng_obs, rng_det, rng_shuffle = self._rngs[robot]
+        # the odometry reports the commanded controls plus noise; the truth used none
+        noisy = controls + rng_control.standard_normal(controls.shape) * self._control_sigma
+        ids = np.flatnonzero(seen).astype(np.int32)
+        obs = add_noise(z[ids], self._obs_sigma, rng_obs)
+        if self.scenario.association == "unknown":
+            order = rng_shuffle.permutation(len(ids))  # the order must not leak identity
+            obs, ids = obs[order], np.full(len(ids), -1, dtype=np.int32)
+        seen_robots = np.flatnonzero(detects)
+        nbrs = np.flatnonzero(links > 0)
+        return SensorData(
+            run=self.run, sender=WORLD_ID, robot=robot, t=t, time=time,
+            dts=np.full(len(controls), self.scenario.motion.dt), controls=noisy,
+            obs=obs, obs_ids=ids, det_ids=self._ids[seen_robots],
+            det=add_noise(det[seen_robots], self._det_sigma, rng_det),
+            det_has_heading=np.ones(len(seen_robots), dtype=bool),
+            nbr_ids=self._ids[nbrs], nbr_strength=links[nbrs].copy(), final=final)
+
