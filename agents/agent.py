@@ -51,6 +51,10 @@ from protocol import (
     encode,
 )
 
+# Unknown association: a landmark is handed to neighbours once seen this often, so that
+# tentative (possibly spurious) landmarks stay local until confirmed.
+SHARE_MIN_COUNT = 3
+
 SENSE = "sense"
 CONSENSUS = "consensus"
 REPORT = "report"
@@ -129,9 +133,16 @@ class Step:
     updates: int = 0
     last_change: float = -1.0  # own change at the last iteration (-1: none yet)
     pairing: dict[int, np.ndarray] = field(default_factory=dict)
+    # Per peer: (our labels, its paired labels, their alignment); labels rarely change
+    # between iterations, so the alignment is reused while both stay the same.
+    aligned: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
     last: dict[int, ConsensusMsg] = field(default_factory=dict)  # newest state per peer
     done_at: dict[int, int] = field(default_factory=dict)  # peer -> its last iteration
     types: dict[int, int] = field(default_factory=dict)  # communication type per peer
+    # Peers whose detection of us has moved our pose this timestep: a detection is one
+    # measurement, used once; iterating on it would let inconsistent detections drag a
+    # pair of robots along together.
+    pose_fused: set[int] = field(default_factory=set)
 
 
 def detection_covariance(det: np.ndarray, detector_heading: float,
@@ -437,7 +448,10 @@ class Agent:
             poses = posterior_consensus_poses(ps, views, self_w)
             fuse_landmarks(ps, views, self_w)
             ps.log_w, ps.poses = log_w, poses
-        add_missing_landmarks(ps, views)
+        if self.params.known:
+            add_missing_landmarks(ps, views)
+        else:
+            add_missing_landmarks(ps, views, SHARE_MIN_COUNT, self.config.map_gate)
 
     def _view(self, step: Step, m: ConsensusMsg, weight: float) -> NeighbourView:
         labels = m.labels
@@ -457,10 +471,18 @@ class Agent:
         pair = step.pairing.get(m.sender)
         if pair is None or pair.shape[0] != self.ps.n:
             pair = step.pairing[m.sender] = rank_pairing(self.ps.log_w, m.log_w)
-        align = align_labels(self.ps.labels, labels[pair])
+        theirs = labels[pair]
+        cached = step.aligned.get(m.sender)
+        if (cached is not None and np.array_equal(cached[0], self.ps.labels)
+                and np.array_equal(cached[1], theirs)):
+            align = cached[2]
+        else:
+            align = align_labels(self.ps.labels, theirs)
+            step.aligned[m.sender] = (self.ps.labels.copy(), theirs, align)
         det = self._detection_of(m.det_ids, m.det, m.det_has_heading, self.robot)
         pose_of_me = pose_of_me_cov = None
-        if det is not None:
+        if det is not None and m.sender not in step.pose_fused:
+            step.pose_fused.add(m.sender)
             pose_of_me = compose(m.poses[pair], pose_from_detection(det))
             their_w = np.exp(m.log_w - m.log_w.max())
             heading = mean_pose(m.poses, their_w / their_w.sum())[2]

@@ -14,9 +14,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp
 
-from agents.fastslam import inv2, mahalanobis2
+from agents.linalg import inv2, logsumexp, mahalanobis2
 from agents.particles import ParticleSet
 from agents.se2 import mean_pose, wrap_angle
 
@@ -94,10 +93,26 @@ def align_labels(labels: np.ndarray, other: np.ndarray) -> np.ndarray:
     return out
 
 
-def _gather(arr: np.ndarray, view: NeighbourView) -> np.ndarray:
-    """The paired neighbour particle's value for each of our slots (garbage where
-    ``align`` is -1). arr : shape (N', C', ...)  ->  shape (N, C, ...)"""
-    return arr[view.pair[:, None], np.maximum(view.align, 0)]
+def _gather(arr: np.ndarray, view: NeighbourView, width: int) -> np.ndarray:
+    """The paired neighbour particle's value for each of our first ``width`` slots
+    (garbage where ``align`` is -1).  arr : shape (N', C', ...)  ->  shape (N, width, ...)
+    """
+    n_theirs, c_theirs = arr.shape[:2]
+    flat = arr.reshape((n_theirs * c_theirs, *arr.shape[2:]))
+    idx = view.pair[:, None] * c_theirs + np.maximum(view.align[:, :width], 0)
+    return flat[idx]
+
+
+def _information(means: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Information form of 2-D Gaussians, as components (faster than 2x2 blocks).
+
+    means : shape (..., 2);  covs : shape (..., 2, 2)  ->  Yxx, Yxy, Yyy, yx, yy : (...)
+    """
+    a, b, d = covs[..., 0, 0], covs[..., 0, 1], covs[..., 1, 1]
+    det = a * d - b * b
+    yxx, yxy, yyy = d / det, -b / det, a / det
+    mx, my = means[..., 0], means[..., 1]
+    return yxx, yxy, yyy, yxx * mx + yxy * my, yxy * mx + yyy * my
 
 
 def fuse_landmarks(ps: ParticleSet, views: list[NeighbourView], self_weight: float) -> None:
@@ -110,37 +125,81 @@ def fuse_landmarks(ps: ParticleSet, views: list[NeighbourView], self_weight: flo
     if width == 0 or not views:
         return
     mine = ps.labels[:, :width] >= 0
-    own_Y, _ = inv2(ps.covs[:, :width])
-    own_y = (own_Y @ ps.means[:, :width, :, None])[..., 0]
-    Y = self_weight * own_Y
-    y = self_weight * own_y
+    own = _information(ps.means[:, :width], ps.covs[:, :width])
+    # Weights sum to one, so Y = Y_own + sum_j w_j [j has it] (Y_j - Y_own).
+    acc = [c.copy() for c in own]
     for v in views:
-        has = (v.align[:, :width] >= 0) & mine
-        their_Y, _ = inv2(_gather(v.covs, v)[:, :width])
-        their_y = (their_Y @ _gather(v.means, v)[:, :width, :, None])[..., 0]
-        Y = Y + v.weight * np.where(has[..., None, None], their_Y, own_Y)
-        y = y + v.weight * np.where(has[..., None], their_y, own_y)
-    covs, _ = inv2(Y)
-    covs = 0.5 * (covs + np.swapaxes(covs, -1, -2))
-    means = (covs @ y[..., None])[..., 0]
-    ps.means[:, :width] = np.where(mine[..., None], means, ps.means[:, :width])
-    ps.covs[:, :width] = np.where(mine[..., None, None], covs, ps.covs[:, :width])
+        w = v.weight * ((v.align[:, :width] >= 0) & mine)
+        theirs = _information(_gather(v.means, v, width), _gather(v.covs, v, width))
+        for total, o, t in zip(acc, own, theirs, strict=True):
+            total += w * (t - o)
+    yxx, yxy, yyy, yx, yy = acc
+    det = yxx * yyy - yxy * yxy
+    sxx, sxy, syy = yyy / det, -yxy / det, yxx / det
+    means = ps.means[:, :width]
+    covs = ps.covs[:, :width]
+    means[..., 0] = np.where(mine, sxx * yx + sxy * yy, means[..., 0])
+    means[..., 1] = np.where(mine, sxy * yx + syy * yy, means[..., 1])
+    covs[..., 0, 0] = np.where(mine, sxx, covs[..., 0, 0])
+    covs[..., 0, 1] = covs[..., 1, 0] = np.where(mine, sxy, covs[..., 0, 1])
+    covs[..., 1, 1] = np.where(mine, syy, covs[..., 1, 1])
 
 
-def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView]) -> int:
+def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView], min_count: int = 0,
+                          gate: float | None = None) -> int:
     """Copy into each of our particles the landmarks its paired neighbour particles hold
-    and it lacks (the union of the data association tables (20)). Returns the count."""
-    added = 0
-    for v in views:
+    and it lacks (the union of the data association tables (20)); a label offered by
+    several neighbours is taken from the first. Returns the count added.
+
+    ``min_count``: only landmarks the neighbour has confirmed that often are taken.
+    ``gate`` (chi-square): a landmark within this Mahalanobis distance of one the
+    particle already holds under another label is the same one seen differently (the
+    particle's own association disagreed with the best particle's), so it is not added.
+    """
+    rows, labels, sources = [], [], []
+    for k, v in enumerate(views):
         theirs = v.labels[v.pair]  # (N, C')
-        present = align_labels(theirs, ps.labels) >= 0
-        rows, cols = np.nonzero((theirs >= 0) & ~present)
-        if rows.size:
-            src = v.pair[rows]
-            ps.insert(rows, v.means[src, cols], v.covs[src, cols], theirs[rows, cols],
-                      v.counts[src, cols])
-            added += rows.size
-    return added
+        present = np.zeros(theirs.shape, dtype=bool)
+        r, c = np.nonzero(v.align >= 0)
+        present[r, v.align[r, c]] = True
+        wanted = (theirs >= 0) & ~present & (v.counts[v.pair] >= min_count)
+        r, c = np.nonzero(wanted)
+        if gate is not None and r.size:
+            near = _near_existing(ps, r, v.means[v.pair[r], c], v.covs[v.pair[r], c], gate)
+            r, c = r[~near], c[~near]
+        rows.append(r)
+        labels.append(theirs[r, c])
+        sources.append(np.column_stack([np.full(r.size, k), v.pair[r], c]))
+    row, label = np.concatenate(rows), np.concatenate(labels)
+    if row.size == 0:
+        return 0
+    src = np.concatenate(sources)
+    order = np.lexsort((src[:, 0], label, row))  # by particle, label, then view order
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = (row[order][1:] != row[order][:-1]) | (label[order][1:] != label[order][:-1])
+    keep = order[first]
+    means = np.empty((keep.size, 2))
+    covs = np.empty((keep.size, 2, 2))
+    counts = np.empty(keep.size, dtype=np.int16)
+    for k, v in enumerate(views):
+        sel = src[keep, 0] == k
+        j, c = src[keep[sel], 1], src[keep[sel], 2]
+        means[sel], covs[sel], counts[sel] = v.means[j, c], v.covs[j, c], v.counts[j, c]
+    ps.insert(row[keep], means, covs, label[keep], counts)
+    return int(keep.size)
+
+
+def _near_existing(ps: ParticleSet, rows: np.ndarray, means: np.ndarray, covs: np.ndarray,
+                   gate: float) -> np.ndarray:
+    """Whether each candidate landmark lies within ``gate`` of a landmark its particle
+    already holds.   rows : shape (K,);  means : shape (K, 2);  covs : shape (K, 2, 2)
+    ->  bool, shape (K,)
+    """
+    width = ps.width
+    d = ps.means[rows, :width] - means[:, None]
+    S_inv, _ = inv2(ps.covs[rows, :width] + covs[:, None])
+    d2 = np.where(ps.labels[rows, :width] >= 0, mahalanobis2(d, S_inv), np.inf)
+    return (d2 < gate).any(axis=1)
 
 
 def cross_log_likelihood(ps: ParticleSet, view: NeighbourView) -> np.ndarray:
@@ -155,8 +214,8 @@ def cross_log_likelihood(ps: ParticleSet, view: NeighbourView) -> np.ndarray:
     if width == 0:
         return np.zeros(ps.n)
     has = (view.align[:, :width] >= 0) & (ps.labels[:, :width] >= 0)
-    d = ps.means[:, :width] - _gather(view.means, view)[:, :width]
-    S_inv, _ = inv2(ps.covs[:, :width] + _gather(view.covs, view)[:, :width])
+    d = ps.means[:, :width] - _gather(view.means, view, width)
+    S_inv, _ = inv2(ps.covs[:, :width] + _gather(view.covs, view, width))
     return np.where(has, -0.5 * mahalanobis2(d, S_inv), 0.0).sum(axis=1)
 
 

@@ -12,8 +12,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp
 
+from agents.linalg import inv2, mahalanobis2
 from agents.particles import COUNT_MAX, ParticleSet, find_slots, mint_labels
 from agents.resampling import RESAMPLERS, effective_sample_size
 from agents.se2 import wrap_angle
@@ -100,21 +100,6 @@ def predict(poses: np.ndarray, dts: np.ndarray, controls: np.ndarray, p: FilterP
 
 # --- measurement model -------------------------------------------------------------------
 
-def inv2(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse and determinant of 2x2 matrices.
-
-    S : shape (..., 2, 2)  ->  (shape (..., 2, 2), shape (...))
-    """
-    a, b, c, d = S[..., 0, 0], S[..., 0, 1], S[..., 1, 0], S[..., 1, 1]
-    det = a * d - b * c
-    inv = np.empty_like(S)
-    inv[..., 0, 0] = d
-    inv[..., 0, 1] = -b
-    inv[..., 1, 0] = -c
-    inv[..., 1, 1] = a
-    return inv / det[..., None, None], det
-
-
 def observation_model(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
                       R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Predicted range-bearing (38), its Jacobian wrt the landmark, and the innovation
@@ -142,12 +127,6 @@ def innovation(z: np.ndarray, zhat: np.ndarray) -> np.ndarray:
     nu = z - zhat
     nu[..., 1] = wrap_angle(nu[..., 1])
     return nu
-
-
-def mahalanobis2(nu: np.ndarray, S_inv: np.ndarray) -> np.ndarray:
-    """nu^T S^-1 nu.   nu : shape (..., 2);  S_inv : shape (..., 2, 2)  ->  shape (...)"""
-    return (nu[..., 0] * (S_inv[..., 0, 0] * nu[..., 0] + S_inv[..., 0, 1] * nu[..., 1])
-            + nu[..., 1] * (S_inv[..., 1, 0] * nu[..., 0] + S_inv[..., 1, 1] * nu[..., 1]))
 
 
 def ekf_update(poses: np.ndarray, means: np.ndarray, covs: np.ndarray, z: np.ndarray,
@@ -348,8 +327,3 @@ def resample_if_needed(ps: ParticleSet, p: FilterParams, rng: np.random.Generato
         return False
     ps.select(p.resampler(w, rng))
     return True
-
-
-def normalised(log_w: np.ndarray) -> np.ndarray:
-    """Log weights shifted so that they sum to one in the linear domain."""
-    return log_w - logsumexp(log_w)

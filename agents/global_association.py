@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from agents.fastslam import inv2, mahalanobis2
+from agents.linalg import inv2, mahalanobis2
 from agents.particles import ParticleSet
 
 _FAR = 1e12

@@ -13,8 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp
 
+from agents.linalg import logsumexp
 from agents.se2 import compose, transform_covs, transform_points
 
 EMPTY = -1

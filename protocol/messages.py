@@ -150,7 +150,8 @@ class ConsensusMsg:
         if dims["N"] == 0:
             raise ProtocolError("field 'log_w': empty particle set")
         c = self.covs[self.labels >= 0]
-        if not np.allclose(c[:, 0, 1], c[:, 1, 0], rtol=1e-6, atol=1e-12):
+        scale = np.abs(c[:, 0, 0]) + np.abs(c[:, 1, 1])
+        if (np.abs(c[:, 0, 1] - c[:, 1, 0]) > 1e-9 * scale).any():
             raise ProtocolError("field 'covs': a covariance is not symmetric")
         _sym_pd("covs", c[:, 0, 0], c[:, 0, 1], c[:, 1, 1])
         if (self.labels < -1).any():

@@ -30,6 +30,10 @@ class ArraySpec:
     shape: tuple[int | str, ...]
     finite: bool = True
 
+    @property
+    def np_dtypes(self) -> frozenset[np.dtype]:
+        return frozenset(np.dtype(d) for d in self.dtypes)
+
 
 @dataclass(frozen=True, slots=True)
 class ScalarSpec:
@@ -102,7 +106,7 @@ def _check_scalar(name: str, value: Any, spec: ScalarSpec) -> Any:
 def _check_array(name: str, value: Any, spec: ArraySpec, dims: dict[str, int]) -> np.ndarray:
     if not isinstance(value, np.ndarray):
         raise ProtocolError(f"field {name!r}: expected an array, got {type(value).__name__}")
-    if value.dtype.str not in spec.dtypes:
+    if value.dtype not in _np_dtypes(spec):
         raise ProtocolError(f"field {name!r}: dtype {value.dtype.str} not in {spec.dtypes}")
     if value.ndim != len(spec.shape):
         raise ProtocolError(f"field {name!r}: expected {len(spec.shape)} dimensions, got "
@@ -119,6 +123,24 @@ def _check_array(name: str, value: Any, spec: ArraySpec, dims: dict[str, int]) -
     return value
 
 
+_DTYPES: dict[tuple[str, ...], frozenset[np.dtype]] = {}
+_FIELDS: dict[type, tuple[tuple[str, ArraySpec | ScalarSpec], ...]] = {}
+
+
+def _np_dtypes(spec: ArraySpec) -> frozenset[np.dtype]:
+    found = _DTYPES.get(spec.dtypes)
+    if found is None:
+        found = _DTYPES[spec.dtypes] = spec.np_dtypes
+    return found
+
+
+def _specs(cls: type) -> tuple[tuple[str, ArraySpec | ScalarSpec], ...]:
+    found = _FIELDS.get(cls)
+    if found is None:
+        found = _FIELDS[cls] = tuple((f.name, f.metadata["spec"]) for f in fields(cls))
+    return found
+
+
 def validate(msg: Any) -> dict[str, int]:
     """Check every field of a message against its spec; return the bound dimensions.
 
@@ -126,15 +148,14 @@ def validate(msg: Any) -> dict[str, int]:
     ``ProtocolError`` naming the first bad field.
     """
     dims: dict[str, int] = {}
-    for f in fields(msg):
-        spec = f.metadata.get("spec")
-        value = getattr(msg, f.name)
+    for name, spec in _specs(type(msg)):
+        value = getattr(msg, name)
         if isinstance(spec, ArraySpec):
-            _check_array(f.name, value, spec, dims)
-        elif isinstance(spec, ScalarSpec):
-            clean = _check_scalar(f.name, value, spec)
+            _check_array(name, value, spec, dims)
+        else:
+            clean = _check_scalar(name, value, spec)
             if clean is not value:
-                object.__setattr__(msg, f.name, clean)
+                object.__setattr__(msg, name, clean)
     return dims
 
 

@@ -10,12 +10,12 @@ from agents.fastslam import (
     associate_unknown,
     ekf_update,
     init_landmarks,
-    inv2,
     observation_model,
     observe,
     predict,
     resample_if_needed,
 )
+from agents.linalg import inv2
 from agents.particles import ParticleSet, find_slots, mint_labels
 from agents.resampling import effective_sample_size, stratified, systematic
 from tests.factories import agent_config, random_particles
