@@ -36,7 +36,13 @@ from agents.consensus import (
     weight_consensus_weights,
 )
 from agents.fastslam import FilterParams, observe, predict, resample_if_needed
-from agents.frames import FrameTable, refine_transform, transform_from_detections
+from agents.frames import (
+    TABLE_COV,
+    FrameTable,
+    TransformEvidence,
+    detection_transform,
+    fuse_transform,
+)
 from agents.global_association import best_map, duplicate_slots, match_maps, relabel, unify
 from agents.particles import ParticleSet
 from agents.se2 import compose, inverse, mean_pose, pose_from_detection
@@ -143,6 +149,7 @@ class Step:
     # measurement, used once; iterating on it would let inconsistent detections drag a
     # pair of robots along together.
     pose_fused: set[int] = field(default_factory=set)
+    detected: set[int] = field(default_factory=set)  # peers whose detections were used
 
 
 def detection_covariance(det: np.ndarray, detector_heading: float,
@@ -173,6 +180,8 @@ class Agent:
         self.frame = config.robot
         self.T_own = np.zeros(3)  # own start frame expressed in the current frame
         self.frames = FrameTable()
+        # Detection-based estimates of other frames in ours, gathered until good enough.
+        self._evidence: dict[int, TransformEvidence] = {}
         self.phase = Phase.IDLE
         self.deadline_s = deadline_s
         self._clock = clock
@@ -197,6 +206,11 @@ class Agent:
     def timestep(self) -> int:
         """The timestep being worked on, or the last finished one."""
         return self._step.sense.t if self._step else self._last_t
+
+    @property
+    def iteration(self) -> int:
+        """The consensus iteration whose messages the agent waits for (0 when idle)."""
+        return self._step.iteration if self.phase is Phase.ITERATING and self._step else 0
 
     # --- events -------------------------------------------------------------------------
 
@@ -396,38 +410,60 @@ class Agent:
         return 1 if mine and theirs else 2 if mine or theirs else 3
 
     def _agree_frame(self, step: Step, msgs: list[ConsensusMsg]) -> bool:
-        """Adopt the lowest frame among neighbours to which a transform is known
-        (min-consensus, (9)); return True if the frame changed."""
-        best: tuple[int, np.ndarray, ConsensusMsg] | None = None
-        my_pose = mean_pose(self.ps.poses, self.ps.weights())
+        """Adopt the lowest frame among neighbours to which a transform is known well
+        enough (min-consensus, (9)); return True if the frame changed.
+
+        A detection adds to the evidence about the neighbour's frame (once per timestep);
+        the frame is adopted when that evidence is ready, or at once when the frame table
+        already links the two frames (communication type 3)."""
+        best: tuple[int, tuple[np.ndarray, np.ndarray], ConsensusMsg] | None = None
+        my_w = self.ps.weights()
+        my_pose, my_cov = mean_pose(self.ps.poses, my_w), pose_covariance(self.ps.poses, my_w)
+        c = self.config
+        det_cov = np.diag([c.detect_sigma_range, c.detect_sigma_bearing,
+                           c.detect_sigma_heading]) ** 2
         for m in msgs:
             if m.frame >= self.frame or (best is not None and m.frame >= best[0]):
                 continue
             mine = self._detection_of(step.sense.det_ids, step.sense.det,
                                       step.sense.det_has_heading, m.sender)
             theirs = self._detection_of(m.det_ids, m.det, m.det_has_heading, self.robot)
-            if mine is not None or theirs is not None:
+            estimate: tuple[np.ndarray, np.ndarray] | None = None
+            known = self.frames.find(m.frame, self.frame)
+            if known is not None:
+                estimate = (known, TABLE_COV)
+            elif (mine is not None or theirs is not None) and m.sender not in step.detected:
+                step.detected.add(m.sender)
                 w = np.exp(m.log_w - m.log_w.max())
-                their_pose = mean_pose(m.poses, w / w.sum())
-                T = transform_from_detections(my_pose, their_pose, mine, theirs)
-            else:
-                T = self.frames.find(m.frame, self.frame)
-            if T is not None:
-                best = (m.frame, T, m)
+                w /= w.sum()
+                found = detection_transform(
+                    my_pose, my_cov, mean_pose(m.poses, w), pose_covariance(m.poses, w),
+                    mine, theirs, det_cov)
+                assert found is not None
+                evidence = self._evidence.get(m.frame)
+                if evidence is None:
+                    evidence = self._evidence[m.frame] = TransformEvidence(*found)
+                else:
+                    evidence.add(*found)
+                if evidence.ready():
+                    estimate = evidence.estimate()
+            if estimate is not None:
+                best = (m.frame, estimate, m)
         if best is None:
             return False
-        frame, T, m = best
+        frame, (T0, P0), m = best
         b = int(np.argmax(m.log_w))
         used = m.labels[b] >= 0
         theirs = (np.asarray(m.means[b, used], float), np.asarray(m.covs[b, used], float),
                   m.labels[b, used])
-        T = refine_transform(T, best_map(self.ps), theirs, self.params.known,
-                             self.config.map_gate)
+        T = fuse_transform(T0, P0, best_map(self.ps), theirs, self.params.known,
+                           self.config.map_gate)
         mine_in_theirs = inverse(T)
         self.ps.transform(mine_in_theirs)
         self.frames.add(self.frame, frame, mine_in_theirs)
         self.T_own = compose(mine_in_theirs, self.T_own)
         self.frame = frame
+        self._evidence.clear()  # it was about frames in our old frame
         return True
 
     # --- fusion -------------------------------------------------------------------------

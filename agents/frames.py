@@ -1,6 +1,7 @@
 """Global frame agreement (17)-(19): transforms between robots' local frames from
 relative detections, a table of known transforms for robots that meet again without a
-detection (communication type 3), and refinement of a transform from shared landmarks.
+detection (communication type 3), and the fusion of such a transform with the
+landmarks both maps share.
 
 Convention: a transform ``T`` of frame a "in" frame b is the pose of a's origin in b,
 so a pose p given in a is ``compose(T, p)`` in b.
@@ -26,8 +27,13 @@ from agents.se2 import (
 # How far a detection-based transform may be off, as an isotropic landmark position
 # uncertainty added while looking for shared landmarks (m^2).
 TRANSFORM_SLACK = 4.0
-MIN_SHARED = 4  # shared landmarks needed to trust an alignment
-MIN_SPREAD = 2.0  # their spread (m, smallest principal axis) so the rotation is defined
+# Uncertainty of a transform taken from the frame table (its origin is not tracked).
+TABLE_COV = np.diag([1.0, 1.0, np.deg2rad(3.0) ** 2])
+# A frame is adopted once the detections gathered give its heading to this accuracy,
+# or after this many timesteps of detections: one detection fixes the relative heading
+# only to a few degrees, which would rotate a whole merged map.
+ADOPT_SIGMA_HEADING = np.deg2rad(1.0)
+ADOPT_MAX_DETECTIONS = 25
 
 
 def transform_from_detections(my_pose: np.ndarray, their_pose: np.ndarray,
@@ -52,6 +58,38 @@ def transform_from_detections(my_pose: np.ndarray, their_pose: np.ndarray,
     if len(estimates) == 1:
         return estimates[0]
     return mean_pose(np.array(estimates), np.full(len(estimates), 1.0 / len(estimates)))
+
+
+class TransformEvidence:
+    """Estimates of one transform from successive detections, fused in information
+    form around the first (independent detection noise; headings wrapped)."""
+
+    def __init__(self, T: np.ndarray, P: np.ndarray) -> None:
+        self._ref = T.copy()
+        self._Y = np.zeros((3, 3))
+        self._y = np.zeros(3)
+        self.count = 0
+        self.add(T, P)
+
+    def add(self, T: np.ndarray, P: np.ndarray) -> None:
+        d = T - self._ref
+        d[2] = wrap_angle(d[2])
+        Yi = np.linalg.inv(P)
+        self._Y += Yi
+        self._y += Yi @ d
+        self.count += 1
+
+    def estimate(self) -> tuple[np.ndarray, np.ndarray]:
+        """The fused transform, shape (3,), and its covariance, shape (3, 3)."""
+        P = np.linalg.inv(self._Y)
+        T = self._ref + P @ self._y
+        T[2] = wrap_angle(T[2])
+        return T, P
+
+    def ready(self) -> bool:
+        """Whether the estimate is good enough to adopt the frame."""
+        return bool(self.count >= ADOPT_MAX_DETECTIONS
+                    or self.estimate()[1][2, 2] <= ADOPT_SIGMA_HEADING**2)
 
 
 class FrameTable:
@@ -110,53 +148,89 @@ class FrameTable:
         return len(self._table)
 
 
-def align_points(src: np.ndarray, dst: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Least-squares rigid transform T with dst ≈ T ⊕ src (weighted 2-D Procrustes).
+def detection_transform(my_pose: np.ndarray, my_cov: np.ndarray, their_pose: np.ndarray,
+                        their_cov: np.ndarray, mine: np.ndarray | None,
+                        theirs: np.ndarray | None, det_cov: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The transform of ``transform_from_detections`` and its covariance, propagated
+    (by a numerical Jacobian) from both robots' pose uncertainty and the detection noise.
 
-    src, dst : shape (P, 2);  weights : shape (P,)  ->  shape (3,)
+    my_cov, their_cov, det_cov : shape (3, 3)  ->  (T shape (3,), P shape (3, 3)) or None
     """
-    w = weights / weights.sum()
-    cs, cd = w @ src, w @ dst
-    a, b = src - cs, dst - cd
-    # Rotation maximising sum w (b · R a): angle of sum w (a x b, a · b).
-    num = (w * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])).sum()
-    den = (w * (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])).sum()
-    th = np.arctan2(num, den)
-    c, s = np.cos(th), np.sin(th)
-    t = cd - np.array([c * cs[0] - s * cs[1], s * cs[0] + c * cs[1]])
-    return np.array([t[0], t[1], wrap_angle(th)])
+    T = transform_from_detections(my_pose, their_pose, mine, theirs)
+    if T is None:
+        return None
+    dets = [d for d in (mine, theirs) if d is not None]
+    x0 = np.concatenate([my_pose, their_pose, *dets])
+    C = np.zeros((x0.size, x0.size))
+    for k, c in enumerate([my_cov, their_cov] + [det_cov] * len(dets)):
+        C[3 * k:3 * k + 3, 3 * k:3 * k + 3] = c
+
+    def f(x: np.ndarray) -> np.ndarray:
+        d = iter(np.split(x[6:], len(dets)))
+        out = transform_from_detections(x[:3], x[3:6],
+                                        next(d) if mine is not None else None,
+                                        next(d) if theirs is not None else None)
+        assert out is not None
+        out[2] = wrap_angle(out[2] - T[2])
+        return out
+
+    h = 1e-6
+    J = np.empty((3, x0.size))
+    for i in range(x0.size):
+        e = np.zeros(x0.size)
+        e[i] = h
+        J[:, i] = (f(x0 + e) - f(x0 - e)) / (2 * h)
+    P = J @ C @ J.T
+    return T, 0.5 * (P + P.T)
 
 
-def refine_transform(T: np.ndarray, mine: tuple[np.ndarray, np.ndarray, np.ndarray],
-                     theirs: tuple[np.ndarray, np.ndarray, np.ndarray], known: bool,
-                     gate: float, rounds: int = 3) -> np.ndarray:
-    """Improve T (the neighbour's frame in mine) by aligning the landmarks both maps
-    share: a detection fixes the relative heading only to a few degrees, which the
-    shared landmarks pin down far better. Shared landmarks are those with the same
-    label (known association) or gated nearest neighbours under T; with too few of
-    them, or too little spread to fix a rotation, T is kept.
+def fuse_transform(T0: np.ndarray, P0: np.ndarray,
+                   mine: tuple[np.ndarray, np.ndarray, np.ndarray],
+                   theirs: tuple[np.ndarray, np.ndarray, np.ndarray], known: bool,
+                   gate: float, rounds: int = 5) -> np.ndarray:
+    """The transform T (the neighbour's frame in mine) that best agrees with both its
+    prior estimate T0 (covariance P0: from a detection or the frame table) and the
+    landmarks both maps hold: Gauss-Newton on
+
+        (T - T0)^T P0^-1 (T - T0) + sum_f r_f^T (Sigma_f + R Sigma'_f R^T)^-1 r_f,
+        r_f = T ⊕ q_f - p_f  (q_f theirs in their frame, p_f mine in my frame).
+
+    Shared landmarks are those with the same label (known association) or gated
+    nearest neighbours under T0 (unknown association). With none, T0 is returned.
 
     mine, theirs : (means (A, 2), covs (A, 2, 2), labels (A,)), each in its own frame
     ->  shape (3,)
     """
-    m_means, m_covs, m_labels = mine
-    t_means, t_covs, t_labels = theirs
+    p_means, p_covs, p_labels = mine
+    q_means, q_covs, q_labels = theirs
+    if known:
+        _, ia, ib = np.intersect1d(p_labels, q_labels, return_indices=True)
+    else:
+        pts = transform_points(T0, q_means)
+        covs = transform_covs(T0, q_covs) + TRANSFORM_SLACK * np.eye(2)
+        # Labels are ignored here: under a wrong T0, shared labels may be wrong too.
+        ia, ib = match_indices(p_means, p_covs, np.full(p_labels.shape, -1), pts, covs,
+                               np.full(q_labels.shape, -2), gate)
+    if ia.size == 0:
+        return T0
+    p, q = p_means[ia], q_means[ib]
+    prior_Y = np.linalg.inv(P0)
+    T = T0.copy()
     for _ in range(rounds):
-        inv = inverse(T)  # my frame in theirs
-        if known:
-            _, ia, ib = np.intersect1d(m_labels, t_labels, return_indices=True)
-        else:
-            pts = transform_points(inv, m_means)
-            covs = transform_covs(inv, m_covs) + TRANSFORM_SLACK * np.eye(2)
-            # Labels are ignored here: under a wrong T, shared labels may be wrong too.
-            none = np.full(m_labels.shape, -1), np.full(t_labels.shape, -2)
-            ia, ib = match_indices(pts, covs, none[0], t_means, t_covs, none[1], gate)
-        if ia.size < MIN_SHARED:
-            return T
-        src = m_means[ia]
-        spread = np.linalg.eigvalsh(np.cov(src.T))[0] if ia.size > 2 else 0.0
-        if np.sqrt(max(spread, 0.0)) < MIN_SPREAD:
-            return T
-        w = 1.0 / np.trace(m_covs[ia] + t_covs[ib], axis1=1, axis2=2)
-        T = inverse(align_points(src, t_means[ib], w))
+        c, s = np.cos(T[2]), np.sin(T[2])
+        R = np.array([[c, -s], [s, c]])
+        r = T[:2] + q @ R.T - p  # (P, 2)
+        W = np.linalg.inv(p_covs[ia] + R @ q_covs[ib] @ R.T)  # (P, 2, 2)
+        J = np.zeros((ia.size, 2, 3))
+        J[:, 0, 0] = J[:, 1, 1] = 1.0
+        J[:, 0, 2] = -s * q[:, 0] - c * q[:, 1]
+        J[:, 1, 2] = c * q[:, 0] - s * q[:, 1]
+        Jt_W = np.swapaxes(J, 1, 2) @ W  # (P, 3, 2)
+        d = T - T0
+        d[2] = wrap_angle(d[2])
+        H = prior_Y + (Jt_W @ J).sum(axis=0)
+        g = prior_Y @ d + (Jt_W @ r[:, :, None])[:, :, 0].sum(axis=0)
+        T = T - np.linalg.solve(H, g)
+        T[2] = wrap_angle(T[2])
     return T

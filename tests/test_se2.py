@@ -8,7 +8,14 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from agents.frames import FrameTable, align_points, transform_from_detections
+from agents.frames import (
+    ADOPT_SIGMA_HEADING,
+    FrameTable,
+    TransformEvidence,
+    detection_transform,
+    fuse_transform,
+    transform_from_detections,
+)
 from agents.se2 import (
     compose,
     inverse,
@@ -156,9 +163,54 @@ def test_frame_table_chains_and_inverts() -> None:
     assert close_pose(other.find(3, 1), compose(T21, T32))
 
 
-def test_align_points_recovers_transform() -> None:
-    rng = np.random.default_rng(5)
-    src = rng.uniform(-20, 20, (10, 2))
-    T = np.array([3.0, -4.0, 0.7])
-    dst = transform_points(T, src)
-    assert close_pose(align_points(src, dst, np.ones(10)), T, 1e-9)
+def test_detection_transform_covariance_matches_monte_carlo() -> None:
+    rng = np.random.default_rng(21)
+    start_a, start_b = np.array([0.0, 0.0, 0.0]), np.array([40.0, -5.0, 1.0])
+    true_a, true_b = np.array([10.0, 10.0, 0.3]), np.array([25.0, 12.0, -2.8])
+    est_a, est_b = relative(start_a, true_a), relative(start_b, true_b)
+    sigma = (0.5, np.deg2rad(2), np.deg2rad(5))
+    det_cov = np.diag(sigma) ** 2
+    pose_cov = np.diag([0.04, 0.04, 1e-4])
+    _, P = detection_transform(est_a, pose_cov, est_b, pose_cov,
+                               _detect(true_a, true_b, None), None, det_cov)
+    samples = []
+    for _ in range(4000):
+        a = est_a + rng.multivariate_normal(np.zeros(3), pose_cov)
+        b = est_b + rng.multivariate_normal(np.zeros(3), pose_cov)
+        T = transform_from_detections(a, b, _detect(true_a, true_b, rng, sigma), None)
+        samples.append(T)
+    S = np.array(samples)
+    S[:, 2] = wrap_angle(S[:, 2] - S[0, 2])
+    np.testing.assert_allclose(np.cov(S.T), P, rtol=0.15, atol=1e-3)
+
+
+def test_fuse_transform_follows_shared_landmarks_against_a_loose_prior() -> None:
+    rng = np.random.default_rng(9)
+    T_true = np.array([4.0, -3.0, 0.3])
+    theirs = rng.uniform(-20, 20, (12, 2))
+    mine = transform_points(T_true, theirs)
+    covs = np.tile(np.eye(2) * 0.01, (12, 1, 1))
+    labels = np.arange(12)
+    T0 = T_true + np.array([1.0, -1.0, np.deg2rad(4)])
+    loose = np.diag([4.0, 4.0, np.deg2rad(10) ** 2])
+    for known in (True, False):
+        T = fuse_transform(T0, loose, (mine, covs, labels), (theirs, covs, labels), known, 9.21)
+        assert close_pose(T, T_true, 1e-3)
+    # A very tight prior wins; with nothing shared the prior is returned.
+    tight = np.diag([1e-8, 1e-8, 1e-10])
+    assert close_pose(fuse_transform(T0, tight, (mine, covs, labels), (theirs, covs, labels),
+                                     True, 9.21), T0, 1e-3)
+    assert fuse_transform(T0, loose, (mine, covs, labels), (theirs, covs, labels + 100),
+                          True, 9.21) is T0
+
+
+def test_transform_evidence_accumulates_until_ready() -> None:
+    P = np.diag([1.0, 1.0, (3 * ADOPT_SIGMA_HEADING) ** 2])
+    ev = TransformEvidence(np.array([1.0, 2.0, 3.1]), P)
+    assert not ev.ready()
+    for k in range(9):
+        ev.add(np.array([1.0, 2.0, -3.1 if k % 2 else 3.1]), P)
+    T, P9 = ev.estimate()
+    np.testing.assert_allclose(P9, P / 10)
+    assert abs(wrap_angle(T[2] - np.pi)) < 0.1  # the mean across the +-pi seam
+    assert ev.ready()
