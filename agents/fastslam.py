@@ -113,12 +113,17 @@ def observation_model(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
     q = np.maximum(dx * dx + dy * dy, _EPS)  # guard a landmark on top of the robot
     r = np.sqrt(q)
     zhat = np.stack([r, wrap_angle(np.arctan2(dy, dx) - poses[..., 2])], axis=-1)
+    a, b, c, d = dx / r, dy / r, -dy / q, dx / q
     H = np.empty((*dx.shape, 2, 2))
-    H[..., 0, 0] = dx / r
-    H[..., 0, 1] = dy / r
-    H[..., 1, 0] = -dy / q
-    H[..., 1, 1] = dx / q
-    S = H @ covs @ np.swapaxes(H, -1, -2) + R
+    H[..., 0, 0], H[..., 0, 1], H[..., 1, 0], H[..., 1, 1] = a, b, c, d
+    # S = H Sigma H^T + R, written out (stacked 2x2 matmuls are slow in numpy).
+    sxx, sxy, syy = covs[..., 0, 0], covs[..., 0, 1], covs[..., 1, 1]
+    u0, u1 = a * sxx + b * sxy, a * sxy + b * syy  # first row of H Sigma
+    w0, w1 = c * sxx + d * sxy, c * sxy + d * syy  # second row
+    S = np.empty((*dx.shape, 2, 2))
+    S[..., 0, 0] = u0 * a + u1 * b + R[0, 0]
+    S[..., 0, 1] = S[..., 1, 0] = u0 * c + u1 * d + R[0, 1]
+    S[..., 1, 1] = w0 * c + w1 * d + R[1, 1]
     return zhat, H, S
 
 

@@ -8,6 +8,7 @@ has been written.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -17,6 +18,8 @@ from typing import TYPE_CHECKING
 from cslam import __version__
 
 if TYPE_CHECKING:
+    from rich.console import Console
+
     from world.scenario import Scenario
 
 EXIT_USAGE = 2
@@ -25,6 +28,14 @@ EXIT_INTERRUPTED = 130
 
 class UserError(Exception):
     """A mistake in what the user asked for; the message is shown as is."""
+
+
+def stdout_console() -> Console:
+    """The console for results: 120 columns when stdout is not a terminal, so that the
+    summary table stays readable in logs and pipes."""
+    from rich.console import Console
+
+    return Console() if sys.stdout.isatty() else Console(width=120)
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
@@ -87,8 +98,45 @@ def cmd_sim(args: argparse.Namespace) -> int:
         summary = simulate(scenario, out,
                            on_step=lambda t: progress.update(task, completed=t + 1))
     if not args.quiet:
-        Console().print(summary_table(summary))
-        Console().print(f"results in {out}  ({summary['totals'].get('wall_s', 0):.1f} s)")
+        out_console = stdout_console()
+        out_console.print(summary_table(summary))
+        out_console.print(f"results in {out}  ({summary['totals'].get('wall_s', 0):.1f} s)")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    from cslam.compare import METHODS, grid, parse_seeds, run_grid, table, write_table
+
+    methods = list(METHODS) if args.methods == "all" else args.methods.split(",")
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise UserError(f"--methods: unknown method {bad[0]!r} (choose from {', '.join(METHODS)}"
+                        " or all)")
+    try:
+        iterations = [int(x) for x in args.iterations.split(",")]
+        seeds = parse_seeds(args.seeds)
+    except ValueError as err:
+        raise UserError(f"--iterations/--seeds: {err}") from None
+    if any(i < 1 for i in iterations):
+        raise UserError("--iterations: counts must be at least 1")
+    scenario = resolve_scenario(argparse.Namespace(
+        scenario=args.scenario, method=None, iterations=None, particles=args.particles,
+        steps=args.steps, seed=None, association=args.association))
+    cells = grid(methods, iterations, seeds)
+    console = Console(stderr=True, quiet=args.quiet)
+    with Progress("[progress.description]{task.description}", BarColumn(),
+                  MofNCompleteColumn(), TimeElapsedColumn(), console=console,
+                  disable=args.quiet) as progress:
+        task = progress.add_task("compare", total=len(cells))
+        results = run_grid(scenario, cells, args.out, args.jobs,
+                           on_done=lambda c: progress.advance(task))
+    csv_path, md_path = write_table(table(results), args.out)
+    if not args.quiet:
+        stdout_console().print(md_path.read_text())
+        stdout_console().print(f"table in {md_path} and {csv_path}")
     return 0
 
 
@@ -102,6 +150,23 @@ def build_parser() -> argparse.ArgumentParser:
                          "process, in lock-step, and write a results folder.")
     add_run_options(sim)
     sim.set_defaults(func=cmd_sim)
+    cmp = sub.add_parser("compare", help="run a grid of methods x iterations x seeds",
+                         description="Run every method at every iteration count for every "
+                         "seed with the one-process driver, and tabulate mean and 95% interval.")
+    cmp.add_argument("--scenario", default="paper", help="scenario file or shipped name")
+    cmp.add_argument("--methods", default="all", help="comma-separated methods, or all")
+    cmp.add_argument("--iterations", default="5,10,15,20",
+                     help="comma-separated iteration counts for weight and posterior")
+    cmp.add_argument("--seeds", default="1-10", help="seeds, e.g. 1-10 or 1,4,7")
+    cmp.add_argument("--particles", type=int, help="particles per robot")
+    cmp.add_argument("--steps", type=int, help="observation timesteps at most")
+    cmp.add_argument("--association", choices=["known", "unknown"])
+    cmp.add_argument("--jobs", type=int, default=max(1, os.cpu_count() or 1),
+                     help="processes in parallel (default: every core)")
+    cmp.add_argument("--out", type=Path, default=Path("results/compare"),
+                     help="folder for the runs and the table (finished runs are reused)")
+    cmp.add_argument("--quiet", action="store_true")
+    cmp.set_defaults(func=cmd_compare)
     return parser
 
 

@@ -65,3 +65,25 @@ def consensus_msg(ps: ParticleSet, sender: int = 2, t: int = 1, iteration: int =
         frame_to=np.zeros(0, I32), frame_T=np.zeros((0, 3)))
     fields.update(overrides)
     return ConsensusMsg(**fields)  # type: ignore[arg-type]
+
+
+def scenario_text(robots: int = 2, steps: int = 40, seed: int = 1, method: str = "posterior",
+                  iterations: int = 5, association: str = "unknown", extra: str = "") -> str:
+    """A small scenario: robots on squares in a 60 m x 60 m world with 40 landmarks,
+    the first two starting close enough to meet at once (head-on: mutual detection)."""
+    squares = [
+        ((10.0, 10.0, 0.0), [[40.0, 10.0], [40.0, 40.0], [10.0, 40.0]]),
+        ((40.0, 16.0, 3.1416), [[10.0, 16.0], [10.0, 46.0], [40.0, 46.0]]),
+        ((50.0, 50.0, 3.1416), [[20.0, 50.0], [20.0, 20.0], [50.0, 20.0]]),
+        ((5.0, 55.0, 0.0), [[55.0, 55.0], [55.0, 5.0], [5.0, 5.0]]),
+        ((30.0, 5.0, 1.5708), [[30.0, 55.0], [5.0, 55.0], [5.0, 5.0]]),
+        ((55.0, 30.0, 3.1416), [[5.0, 30.0], [5.0, 5.0], [55.0, 5.0]]),
+    ]
+    lines = [f'name = "small"\nseed = {seed}\nsteps = {steps}\nassociation = "{association}"',
+             "[world]\nsize = [60.0, 60.0]\nlandmark_count = 40",
+             f'[consensus]\nmethod = "{method}"\niterations = {iterations}', extra]
+    for k in range(robots):
+        start, wps = squares[k]
+        lines.append(f"[[robots]]\nid = {k + 1}\nstart = {list(start)}\nwaypoints = {wps}\n"
+                     "loops = 1")
+    return "\n\n".join(lines) + "\n"

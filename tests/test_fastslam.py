@@ -67,7 +67,7 @@ def test_observation_model_by_hand_and_jacobian_numerically() -> None:
         zp, _, _ = observation_model(pose, m + dm, np.eye(2), R)
         zm, _, _ = observation_model(pose, m - dm, np.eye(2), R)
         np.testing.assert_allclose((zp - zm) / (2 * eps), H[:, k], atol=1e-6)
-    np.testing.assert_allclose(S, H @ (0.5 * np.eye(2)) @ H.T + R)
+    np.testing.assert_allclose(S, H @ (0.5 * np.eye(2)) @ H.T + R, atol=1e-12)
 
 
 def test_bearing_wraps_at_pi() -> None:

@@ -1,0 +1,5 @@
+"""`python -m cslam` runs the command line."""
+
+from cslam.cli import main
+
+main()

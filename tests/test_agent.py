@@ -1,0 +1,185 @@
+"""The agent as a sans-IO state machine, and the one-process driver's routing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from agents.agent import (
+    CONSENSUS,
+    REPORT,
+    SENSE,
+    Agent,
+    Deadline,
+    PeerLeft,
+    Phase,
+    Received,
+    Send,
+)
+from cslam.driver import LocalNetwork
+from protocol import ConsensusMsg, Report, decode, encode
+from tests.factories import agent_config, scenario_text, sensor_data
+from world.scenario import parse_scenario
+from world.simulation import World
+
+
+def only(sends: list[Send], channel: str) -> list[Send]:
+    return [s for s in sends if s.channel == channel]
+
+
+def report_of(sends: list[Send]) -> Report:
+    (rep,) = only(sends, REPORT)
+    msg = decode(rep.payload)
+    assert isinstance(msg, Report)
+    return msg
+
+
+def sense(agent: Agent, t: int, nbrs: tuple[int, ...] = (), now: float = 0.0,
+          **kw: object) -> list[Send]:
+    msg = sensor_data(robot=agent.robot, t=t, nbrs=nbrs, **kw)
+    return agent.handle(Received(SENSE, 0, encode(msg)), now)
+
+
+def test_alone_a_robot_reports_at_once_in_single_mode() -> None:
+    agent = Agent(agent_config())
+    out = sense(agent, 0)
+    rep = report_of(out)
+    assert not only(out, CONSENSUS)
+    assert (rep.t, rep.mode, rep.iterations, rep.frame) == (0, "single", 0, 1)
+    assert rep.map_means.shape[0] == 3  # three observations, three new landmarks
+    assert agent.phase is Phase.IDLE and agent.deadline is None
+
+
+def test_with_a_neighbour_it_publishes_and_waits_until_the_deadline() -> None:
+    agent = Agent(agent_config(method="posterior", iterations=3), deadline_s=2.0)
+    out = sense(agent, 0, nbrs=(2,), now=10.0)
+    (msg,) = only(out, CONSENSUS)
+    assert msg.to == (2,) and not only(out, REPORT)
+    cm = decode(msg.payload)
+    assert isinstance(cm, ConsensusMsg) and (cm.t, cm.iteration, cm.change) == (0, 1, -1.0)
+    assert agent.phase is Phase.ITERATING and agent.deadline == pytest.approx(12.0)
+    # Nothing came: at the deadline it goes on alone, to iteration 2.
+    out = agent.handle(Deadline(), 12.0)
+    (msg,) = only(out, CONSENSUS)
+    assert decode(msg.payload).iteration == 2
+    # A neighbour that left is not waited for: the loop ends at once.
+    out = agent.handle(PeerLeft(2), 12.5)
+    rep = report_of(out)
+    assert rep.mode == "single" and rep.wait_ms == pytest.approx(2500.0)
+    assert agent.phase is Phase.IDLE
+
+
+def test_bad_messages_are_rejected_with_a_reason_and_counted() -> None:
+    agent = Agent(agent_config())
+    agent.handle(Received(SENSE, 0, b"\x00garbage"), 0.0)
+    other = sensor_data(robot=2, t=0, nbrs=(1,))  # someone else's data
+    agent.handle(Received(SENSE, 0, encode(other)), 0.0)
+    out = sense(agent, 0, nbrs=(2,))
+    neighbour = decode(only(out, CONSENSUS)[0].payload)
+    assert isinstance(neighbour, ConsensusMsg)
+    # A message claiming to come from robot 3 on robot 2's key.
+    agent.handle(Received(CONSENSUS, 2, only(out, CONSENSUS)[0].payload), 0.0)
+    out = agent.handle(PeerLeft(2), 1.0)
+    rep = report_of(out)
+    assert rep.rejected == 3
+    assert rep.rejections[0].startswith("world: not a msgpack message")
+    assert "robot 2" in rep.rejections[1]
+    assert "does not match its key" in rep.rejections[2]
+    assert rep.bytes_recv > 0  # rejected bytes still came over the wire
+
+
+def _pair(method: str = "posterior", iterations: int = 4) -> tuple[Agent, Agent]:
+    return (Agent(agent_config(robot=1, method=method, iterations=iterations)),
+            Agent(agent_config(robot=2, method=method, iterations=iterations)))
+
+
+def _exchange(a: Agent, b: Agent, t: int) -> tuple[Report, Report]:
+    """Run one timestep of two linked agents by hand, delivering messages in order."""
+    queue: list[tuple[Agent, Send]] = []
+    reports: dict[int, Report] = {}
+    for agent in (a, b):
+        nbr = 2 if agent.robot == 1 else 1
+        queue += [(agent, s) for s in sense(agent, t, nbrs=(nbr,))]
+    while queue:
+        sender, s = queue.pop(0)
+        if s.channel == REPORT:
+            reports[sender.robot] = report_of([s])
+            continue
+        receiver = b if sender is a else a
+        queue += [(receiver, x) for x in
+                  receiver.handle(Received(CONSENSUS, sender.robot, s.payload), 0.0)]
+    return reports[1], reports[2]
+
+
+def _bytes(reports: list[Report], peer: int, field: str) -> int:
+    return sum(int(getattr(r, field)[r.peer_ids == peer].sum()) for r in reports)
+
+
+def test_two_agents_iterate_and_count_the_same_bytes() -> None:
+    a, b = _pair()
+    reps_a, reps_b = [], []
+    for t in range(3):
+        ra, rb = _exchange(a, b, t)
+        assert ra.iterations == rb.iterations >= 1
+        reps_a.append(ra)
+        reps_b.append(rb)
+    # No detections: the frames stay apart, so nothing is fused.
+    assert ra.mode == rb.mode == "single" and ra.nbr_types.tolist() == [3]
+    # A message that arrives after its timestep's report (a neighbour's "done") is
+    # counted in the next report: over a run the two ends agree exactly.
+    reps_a.append(report_of(sense(a, 3)))
+    reps_b.append(report_of(sense(b, 3)))
+    assert _bytes(reps_a, 2, "peer_bytes_sent") == _bytes(reps_b, 1, "peer_bytes_recv") > 0
+    assert _bytes(reps_b, 1, "peer_bytes_sent") == _bytes(reps_a, 2, "peer_bytes_recv") > 0
+    assert sum(r.msgs_sent for r in reps_a) == sum(r.msgs_recv for r in reps_b)
+
+
+def test_messages_that_arrive_before_the_sensor_data_are_used() -> None:
+    a, b = _pair(iterations=2)
+    early = only(sense(b, 0, nbrs=(1,)), CONSENSUS)[0]
+    a.handle(Received(CONSENSUS, 2, early.payload), 0.0)  # before a's own timestep 0
+    out = sense(a, 0, nbrs=(2,))
+    msgs = [decode(s.payload) for s in only(out, CONSENSUS)]
+    # Iteration 1 was completed with b's early message: a is already at iteration 2.
+    assert [m.iteration for m in msgs] == [1, 2]
+
+
+def test_the_single_method_never_communicates() -> None:
+    agent = Agent(agent_config(method="single"))
+    out = sense(agent, 0, nbrs=(2, 3))
+    assert not only(out, CONSENSUS) and report_of(out).mode == "single"
+
+
+def _small_world(robots: int, **kw: object) -> World:
+    return World(parse_scenario(scenario_text(robots=robots, **kw), "small.toml"), "t")
+
+
+def test_driver_delivers_only_to_current_neighbours() -> None:
+    world = _small_world(3, steps=30)
+    net = LocalNetwork([world.agent_config(k) for k in world.robot_ids])
+    seen: dict[int, set[int]] = {k: set() for k in world.robot_ids}
+    while (ws := world.step()) is not None:
+        links = ws.truth.links
+        ids = ws.truth.robot_ids.tolist()
+        for rep in net.step(ws.sensor):
+            k = rep.sender
+            seen[k] |= set(rep.peer_ids[rep.peer_bytes_recv > 0].tolist())
+            linked = {ids[j] for j in np.nonzero(links[ids.index(k)] > 0)[0]}
+            assert set(rep.nbr_ids.tolist()) == linked
+            assert set(rep.peer_ids[rep.peer_bytes_recv > 0].tolist()) <= linked
+    assert seen[1] == {2} and seen[2] == {1}  # robot 3 is never in their range
+    assert seen[3] == set()
+
+
+def test_two_robots_that_meet_merge_frames_and_maps() -> None:
+    world = _small_world(2, steps=40, method="posterior", iterations=5)
+    net = LocalNetwork([world.agent_config(k) for k in world.robot_ids])
+    last: dict[int, Report] = {}
+    while (ws := world.step()) is not None:
+        for rep in net.step(ws.sensor):
+            last[rep.sender] = rep
+    assert last[1].frame == last[2].frame == 1
+    assert last[2].mode == "multi"
+    # Robot 2 now holds robot 1's landmarks too: the maps share most labels.
+    shared = np.intersect1d(last[1].map_labels, last[2].map_labels)
+    assert shared.size >= 0.8 * min(last[1].map_labels.size, last[2].map_labels.size)
