@@ -13,7 +13,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.linalg import inv2, mahalanobis2
 from agents.particles import COUNT_MAX, ParticleSet, find_slots, mint_labels
 from agents.resampling import RESAMPLERS, effective_sample_size
 from agents.se2 import wrap_angle
@@ -127,31 +126,50 @@ def observation_model(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
     return zhat, H, S
 
 
-def innovation(z: np.ndarray, zhat: np.ndarray) -> np.ndarray:
-    """z - zhat with the bearing wrapped.  z, zhat : shape (..., 2)  ->  shape (..., 2)"""
-    nu = z - zhat
-    nu[..., 1] = wrap_angle(nu[..., 1])
-    return nu
+def _mul(A: tuple[np.ndarray, ...], B: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """Product of batches of 2x2 matrices given as (m00, m01, m10, m11) components."""
+    a00, a01, a10, a11 = A
+    b00, b01, b10, b11 = B
+    return (a00 * b00 + a01 * b10, a00 * b01 + a01 * b11,
+            a10 * b00 + a11 * b10, a10 * b01 + a11 * b11)
+
+
+def _t(A: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    return A[0], A[2], A[1], A[3]
 
 
 def ekf_update(poses: np.ndarray, means: np.ndarray, covs: np.ndarray, z: np.ndarray,
                R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One EKF update per (particle, landmark, observation) triple, Joseph form.
+    """One EKF update per (particle, landmark, observation) triple, Joseph form, written
+    out per matrix entry (stacked 2x2 matmuls are slow in numpy).
 
     poses : shape (K, 3);  means : shape (K, 2);  covs : shape (K, 2, 2);  z : shape (K, 2)
     ->  new means (K, 2), new covariances (K, 2, 2), log-likelihoods (K,) of z (24)
     """
-    zhat, H, S = observation_model(poses, means, covs, R)
-    S_inv, det = inv2(S)
-    nu = innovation(z, zhat)
-    Ht = np.swapaxes(H, -1, -2)
-    gain = covs @ Ht @ S_inv  # K = Sigma H^T S^-1
-    new_means = means + (gain @ nu[..., None])[..., 0]
-    A = np.eye(2) - gain @ H
-    new_covs = A @ covs @ np.swapaxes(A, -1, -2) + gain @ R @ np.swapaxes(gain, -1, -2)
-    new_covs = 0.5 * (new_covs + np.swapaxes(new_covs, -1, -2))
+    zhat, H2, S2 = observation_model(poses, means, covs, R)
+    H = (H2[:, 0, 0], H2[:, 0, 1], H2[:, 1, 0], H2[:, 1, 1])
+    s00, s01, s11 = S2[:, 0, 0], S2[:, 0, 1], S2[:, 1, 1]
+    det = s00 * s11 - s01 * s01
+    S_inv = (s11 / det, -s01 / det, -s01 / det, s00 / det)
+    P = (covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 0], covs[:, 1, 1])
+    gain = _mul(_mul(P, _t(H)), S_inv)  # K = Sigma H^T S^-1
+    nu_r = z[:, 0] - zhat[:, 0]
+    nu_b = wrap_angle(z[:, 1] - zhat[:, 1])
+    new_means = np.empty_like(means)
+    new_means[:, 0] = means[:, 0] + gain[0] * nu_r + gain[1] * nu_b
+    new_means[:, 1] = means[:, 1] + gain[2] * nu_r + gain[3] * nu_b
+    KH = _mul(gain, H)
+    A = (1.0 - KH[0], -KH[1], -KH[2], 1.0 - KH[3])
+    Rc = (R[0, 0], R[0, 1], R[1, 0], R[1, 1])
+    J = _mul(_mul(A, P), _t(A))  # Joseph form: A Sigma A^T + K R K^T stays PD
+    KRK = _mul(_mul(gain, Rc), _t(gain))
+    new_covs = np.empty_like(covs)
+    new_covs[:, 0, 0] = J[0] + KRK[0]
+    new_covs[:, 0, 1] = new_covs[:, 1, 0] = 0.5 * (J[1] + J[2] + KRK[1] + KRK[2])
+    new_covs[:, 1, 1] = J[3] + KRK[3]
     # log N(nu; 0, S) (24)
-    loglik = -0.5 * mahalanobis2(nu, S_inv) - 0.5 * np.log((2 * np.pi) ** 2 * det)
+    d2 = S_inv[0] * nu_r * nu_r + 2 * S_inv[1] * nu_r * nu_b + S_inv[3] * nu_b * nu_b
+    loglik = -0.5 * d2 - 0.5 * np.log((2 * np.pi) ** 2 * det)
     return new_means, new_covs, loglik
 
 
@@ -232,10 +250,14 @@ def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams) -> Asso
     valid = near_range[:, cols]  # (N, W)
     zhat, _, S = observation_model(ps.poses[:, None, :], ps.means[:, cols], ps.covs[:, cols],
                                    p.R)
-    S_inv, det = inv2(S)
-    nu = innovation(obs[None, :, None, :], zhat[:, None, :, :])  # (N, Z, W, 2)
-    d2 = mahalanobis2(nu, S_inv[:, None])  # (N, Z, W)
-    d2 = np.where(valid[:, None, :], d2, np.inf)
+    s00, s01, s11 = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]
+    det = s00 * s11 - s01 * s01
+    # Innovations of every observation against every candidate, per particle: (N, Z, W).
+    nu_r = obs[None, :, None, 0] - zhat[:, None, :, 0]
+    nu_b = wrap_angle(obs[None, :, None, 1] - zhat[:, None, :, 1])
+    d2 = ((s11 / det)[:, None] * nu_r * nu_r - (2 * s01 / det)[:, None] * nu_r * nu_b
+          + (s00 / det)[:, None] * nu_b * nu_b)
+    d2[~np.broadcast_to(valid[:, None, :], d2.shape)] = np.inf
     # Maximum likelihood: minimise d2 + log|S| among the gated candidates.
     score = np.where(d2 < p.gate_known, d2 + np.log(det)[:, None, :], np.inf)
     best = score.argmin(axis=2)

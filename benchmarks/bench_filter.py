@@ -60,6 +60,11 @@ def filter_step_ms(n: int, m: int, known: bool, rng: np.random.Generator) -> flo
     pose = np.zeros(3)
     times = []
     for _ in range(STEPS):
+        # The true robot drives a wide arc; its odometry is noisy.
+        for _ in range(8):
+            pose = np.array([pose[0] + 0.075 * np.cos(0.05 + pose[2]),
+                             pose[1] + 0.075 * np.sin(0.05 + pose[2]),
+                             pose[2] + 0.075 * np.sin(0.05) / 4.0])
         controls = np.column_stack([np.full(8, 3.0) + rng.normal(0, 1, 8),
                                     np.full(8, 0.05) + rng.normal(0, 0.17, 8)])
         d = landmarks - pose[:2]
