@@ -33,6 +33,7 @@ def _robot_mean(key: str) -> Callable[[dict], float]:
 
 
 FIGURES["map_error_m"] = _robot_mean("map_error_m")
+FIGURES["map_error_aligned_m"] = _robot_mean("map_error_aligned_m")
 FIGURES["ate_m"] = _robot_mean("ate_rmse_m")
 FIGURES["coverage"] = _robot_mean("coverage")
 FIGURES["full_coverage_step"] = _robot_mean("full_coverage_step")

@@ -144,6 +144,29 @@ def map_metrics(est_world: np.ndarray, truth: np.ndarray, gate: float) -> MapMet
                       len(est_world) - int(ei.size))
 
 
+def aligned_map_error(est_world: np.ndarray, truth: np.ndarray, gate: float) -> float:
+    """Mean error of the matched landmarks after the rigid transform that best aligns
+    them with the truth (least squares): the map's shape error without its registration
+    error — how far the whole map is shifted and turned against the frame it is judged
+    in, which (40) includes and which no robot can observe. NaN below 3 matches.
+
+    Parameters: ``est_world`` shape (M, 2), ``truth`` shape (L, 2), ``gate`` in metres.
+    """
+    est_world = np.asarray(est_world, dtype=float).reshape(-1, 2)
+    truth = np.asarray(truth, dtype=float).reshape(-1, 2)
+    ei, ti = match_landmarks(est_world, truth, gate)
+    if ei.size < 3:
+        return math.nan
+    a, b = est_world[ei], truth[ti]
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    u, v = a - ca, b - cb
+    th = math.atan2(float((u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]).sum()),
+                    float((u * v).sum()))
+    c, s = math.cos(th), math.sin(th)
+    moved = (u @ np.array([[c, s], [-s, c]])) + cb
+    return float(np.hypot(*(moved - b).T).mean())
+
+
 def position_error(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """Euclidean position error of poses, the paper's (41).
 

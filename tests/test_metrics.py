@@ -11,6 +11,7 @@ from scipy.optimize import linear_sum_assignment
 
 from cslam.metrics import (
     MapMetrics,
+    aligned_map_error,
     ate_rmse,
     covs_to_world,
     map_metrics,
@@ -195,3 +196,16 @@ def test_position_error_and_ate() -> None:
     assert float(position_error(est[0], truth[0])) == 5.0
     assert ate_rmse(np.array([3.0, 4.0])) == pytest.approx(math.sqrt(12.5))
     assert math.isnan(ate_rmse(np.array([])))
+
+
+def test_aligned_map_error_removes_only_the_rigid_registration_error() -> None:
+    rng = np.random.default_rng(12)
+    truth = rng.uniform(0, 50, (30, 2))
+    turned = points_to_world(np.array([1.0, -0.5, np.deg2rad(2.0)]), truth)
+    assert map_metrics(turned, truth, 5.0).mean_error > 0.5
+    assert aligned_map_error(turned, truth, 5.0) == pytest.approx(0.0, abs=1e-9)
+    # Shape errors stay: independent noise of 0.3 m per axis is not aligned away.
+    noisy = truth + rng.normal(0, 0.3, truth.shape)
+    assert aligned_map_error(noisy, truth, 5.0) == pytest.approx(
+        map_metrics(noisy, truth, 5.0).mean_error, rel=0.15)
+    assert math.isnan(aligned_map_error(truth[:2], truth, 5.0))
