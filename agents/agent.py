@@ -39,13 +39,14 @@ from agents.fastslam import FilterParams, observe, predict, resample_if_needed
 from agents.frames import (
     TABLE_COV,
     FrameTable,
+    PointEvidence,
     TransformEvidence,
     detection_transform,
     fuse_transform,
 )
 from agents.global_association import best_map, duplicate_slots, match_maps, relabel, unify
 from agents.particles import ParticleSet
-from agents.se2 import compose, inverse, mean_pose, pose_from_detection
+from agents.se2 import compose, inverse, mean_pose, pose_from_detection, wrap_angle
 from protocol import (
     AgentConfig,
     ConsensusDone,
@@ -60,6 +61,9 @@ from protocol import (
 # Unknown association: a landmark is handed to neighbours once seen this often, so that
 # tentative (possibly spurious) landmarks stay local until confirmed.
 SHARE_MIN_COUNT = 3
+
+# Variance standing for "not measured" (a heading a detection does not give).
+UNKNOWN_VARIANCE = 1e6
 
 SENSE = "sense"
 CONSENSUS = "consensus"
@@ -182,6 +186,7 @@ class Agent:
         self.frames = FrameTable()
         # Detection-based estimates of other frames in ours, gathered until good enough.
         self._evidence: dict[int, TransformEvidence] = {}
+        self._points: dict[int, PointEvidence] = {}
         self.phase = Phase.IDLE
         self.deadline_s = deadline_s
         self._clock = clock
@@ -400,9 +405,57 @@ class Agent:
     # --- frames -------------------------------------------------------------------------
 
     def _detection_of(self, det_ids: np.ndarray, det: np.ndarray, has_heading: np.ndarray,
-                      robot: int) -> np.ndarray | None:
-        hit = np.nonzero((det_ids == robot) & has_heading)[0]
-        return det[hit[0]] if hit.size else None
+                      robot: int) -> tuple[np.ndarray, bool] | None:
+        """A detection of ``robot`` (one with heading if there is one): (range, bearing,
+        heading) and whether the heading was measured."""
+        hit = np.nonzero(det_ids == robot)[0]
+        if not hit.size:
+            return None
+        with_heading = hit[has_heading[hit]]
+        i = with_heading[0] if with_heading.size else hit[0]
+        return det[i], bool(has_heading[i])
+
+    def _pose_detections(self, mine: tuple[np.ndarray, bool] | None,
+                         theirs: tuple[np.ndarray, bool] | None
+                         ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray] | None:
+        """Detections that fix the relative pose, and their noise: those with a measured
+        heading; or, with none, a mutual pair whose two bearings give the relative
+        heading (th' - th = b - b' + pi). None when only headingless one-way ones exist.
+        """
+        c = self.config
+        noise = np.array([c.detect_sigma_range, c.detect_sigma_bearing, c.detect_sigma_heading])
+        full = [d[0] if d is not None and d[1] else None for d in (mine, theirs)]
+        if full[0] is not None or full[1] is not None:
+            return full[0], full[1], np.diag(noise**2)
+        if mine is None or theirs is None:
+            return None
+        h = wrap_angle(mine[0][1] - theirs[0][1] + np.pi)
+        noise[2] = np.sqrt(2.0) * c.detect_sigma_bearing
+        return (np.array([mine[0][0], mine[0][1], h]), np.array([theirs[0][0], theirs[0][1], -h]),
+                np.diag(noise**2))
+
+    def _add_point(self, points: PointEvidence, my_pose: np.ndarray, my_cov: np.ndarray,
+                   their_pose: np.ndarray, their_cov: np.ndarray,
+                   mine: tuple[np.ndarray, bool] | None,
+                   theirs: tuple[np.ndarray, bool] | None) -> None:
+        """Pair, for each headingless detection, the detected robot's position in both
+        frames: from the detector's pose and the range and bearing, and from the detected
+        robot's own estimate."""
+        for det, (p_pose, p_cov), (q_pose, q_cov), flip in (
+                (mine, (my_pose, my_cov), (their_pose, their_cov), False),
+                (theirs, (their_pose, their_cov), (my_pose, my_cov), True)):
+            if det is None:
+                continue
+            seen = compose(p_pose, pose_from_detection(det[0]))[:2]
+            seen_cov = detection_covariance(det[0], p_pose[2], self.config)[:2, :2]
+            # The detector's heading uncertainty swings the point round it.
+            lever = np.array([-(seen[1] - p_pose[1]), seen[0] - p_pose[0]])
+            seen_cov = seen_cov + p_cov[:2, :2] + p_cov[2, 2] * np.outer(lever, lever)
+            other, other_cov = q_pose[:2], q_cov[:2, :2]
+            if flip:  # their detection of me: the point is mine (p), seen in theirs (q)
+                points.add(other, seen, other_cov, seen_cov)
+            else:
+                points.add(seen, other, seen_cov, other_cov)
 
     def _comm_type(self, step: Step, m: ConsensusMsg) -> int:
         mine = bool((step.sense.det_ids == m.sender).any())
@@ -419,9 +472,6 @@ class Agent:
         best: tuple[int, tuple[np.ndarray, np.ndarray], ConsensusMsg] | None = None
         my_w = self.ps.weights()
         my_pose, my_cov = mean_pose(self.ps.poses, my_w), pose_covariance(self.ps.poses, my_w)
-        c = self.config
-        det_cov = np.diag([c.detect_sigma_range, c.detect_sigma_bearing,
-                           c.detect_sigma_heading]) ** 2
         for m in msgs:
             if m.frame >= self.frame or (best is not None and m.frame >= best[0]):
                 continue
@@ -436,17 +486,24 @@ class Agent:
                 step.detected.add(m.sender)
                 w = np.exp(m.log_w - m.log_w.max())
                 w /= w.sum()
-                found = detection_transform(
-                    my_pose, my_cov, mean_pose(m.poses, w), pose_covariance(m.poses, w),
-                    mine, theirs, det_cov)
-                assert found is not None
-                evidence = self._evidence.get(m.frame)
-                if evidence is None:
-                    evidence = self._evidence[m.frame] = TransformEvidence(*found)
+                their_pose, their_cov = mean_pose(m.poses, w), pose_covariance(m.poses, w)
+                dets = self._pose_detections(mine, theirs)
+                if dets is not None:
+                    found = detection_transform(my_pose, my_cov, their_pose, their_cov, *dets)
+                    assert found is not None
+                    evidence = self._evidence.get(m.frame)
+                    if evidence is None:
+                        evidence = self._evidence[m.frame] = TransformEvidence(*found)
+                    else:
+                        evidence.add(*found)
+                    if evidence.ready():
+                        estimate = evidence.estimate()
                 else:
-                    evidence.add(*found)
-                if evidence.ready():
-                    estimate = evidence.estimate()
+                    points = self._points.setdefault(m.frame, PointEvidence())
+                    self._add_point(points, my_pose, my_cov, their_pose, their_cov,
+                                    mine, theirs)
+                    if points.ready():
+                        estimate = points.estimate()
             if estimate is not None:
                 best = (m.frame, estimate, m)
         if best is None:
@@ -464,6 +521,7 @@ class Agent:
         self.T_own = compose(mine_in_theirs, self.T_own)
         self.frame = frame
         self._evidence.clear()  # it was about frames in our old frame
+        self._points.clear()
         return True
 
     # --- fusion -------------------------------------------------------------------------
@@ -515,15 +573,20 @@ class Agent:
         else:
             align = align_labels(self.ps.labels, theirs)
             step.aligned[m.sender] = (self.ps.labels.copy(), theirs, align)
-        det = self._detection_of(m.det_ids, m.det, m.det_has_heading, self.robot)
+        found = self._detection_of(m.det_ids, m.det, m.det_has_heading, self.robot)
         pose_of_me = pose_of_me_cov = None
-        if det is not None and m.sender not in step.pose_fused:
+        if found is not None and m.sender not in step.pose_fused:
             step.pose_fused.add(m.sender)
+            det, has_heading = found
             pose_of_me = compose(m.poses[pair], pose_from_detection(det))
             their_w = np.exp(m.log_w - m.log_w.max())
             heading = mean_pose(m.poses, their_w / their_w.sum())[2]
             pose_of_me_cov = (pose_covariance(pose_of_me, self.ps.weights())
                               + detection_covariance(det, heading, self.config))
+            if not has_heading:  # a position fix only: the heading stays ours
+                pose_of_me[:, 2] = self.ps.poses[:, 2]
+                pose_of_me_cov[2, :] = pose_of_me_cov[:, 2] = 0.0
+                pose_of_me_cov[2, 2] = UNKNOWN_VARIANCE
         return NeighbourView(m.sender, weight, m.log_w, m.poses, m.means.astype(float),
                              m.covs.astype(float), labels, m.counts, pair, align, pose_of_me,
                              pose_of_me_cov)

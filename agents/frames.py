@@ -34,6 +34,11 @@ TABLE_COV = np.diag([1.0, 1.0, np.deg2rad(3.0) ** 2])
 # only to a few degrees, which would rotate a whole merged map.
 ADOPT_SIGMA_HEADING = np.deg2rad(1.0)
 ADOPT_MAX_DETECTIONS = 25
+# Detections without heading: how many are kept, and how far apart (m, along their
+# main axis) the detected positions must lie before they define a rotation (points
+# on a line do; points bunched together do not).
+POINT_WINDOW = 60
+POINT_MIN_SPREAD = 1.0
 
 
 def transform_from_detections(my_pose: np.ndarray, their_pose: np.ndarray,
@@ -214,23 +219,88 @@ def fuse_transform(T0: np.ndarray, P0: np.ndarray,
                                np.full(q_labels.shape, -2), gate)
     if ia.size == 0:
         return T0
-    p, q = p_means[ia], q_means[ib]
-    prior_Y = np.linalg.inv(P0)
-    T = T0.copy()
+    T, _ = solve_rigid(T0, p_means[ia], q_means[ib], p_covs[ia], q_covs[ib],
+                       (T0, np.linalg.inv(P0)), rounds)
+    return T
+
+
+def solve_rigid(T: np.ndarray, p: np.ndarray, q: np.ndarray, p_covs: np.ndarray,
+                q_covs: np.ndarray, prior: tuple[np.ndarray, np.ndarray] | None = None,
+                rounds: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton for the rigid transform T with p_i ≈ T ⊕ q_i, each pair weighted by
+    (Sigma_p + R Sigma_q R^T)^-1, optionally with a prior (T0, information Y0).
+
+    T : shape (3,) start;  p, q : shape (P, 2);  p_covs, q_covs : shape (P, 2, 2)
+    ->  T shape (3,), its information matrix shape (3, 3)
+    """
+    T = T.copy()
+    H = np.zeros((3, 3))
     for _ in range(rounds):
         c, s = np.cos(T[2]), np.sin(T[2])
         R = np.array([[c, -s], [s, c]])
         r = T[:2] + q @ R.T - p  # (P, 2)
-        W = np.linalg.inv(p_covs[ia] + R @ q_covs[ib] @ R.T)  # (P, 2, 2)
-        J = np.zeros((ia.size, 2, 3))
+        W = np.linalg.inv(p_covs + R @ q_covs @ R.T)  # (P, 2, 2)
+        J = np.zeros((p.shape[0], 2, 3))
         J[:, 0, 0] = J[:, 1, 1] = 1.0
         J[:, 0, 2] = -s * q[:, 0] - c * q[:, 1]
         J[:, 1, 2] = c * q[:, 0] - s * q[:, 1]
         Jt_W = np.swapaxes(J, 1, 2) @ W  # (P, 3, 2)
-        d = T - T0
-        d[2] = wrap_angle(d[2])
-        H = prior_Y + (Jt_W @ J).sum(axis=0)
-        g = prior_Y @ d + (Jt_W @ r[:, :, None])[:, :, 0].sum(axis=0)
+        H = (Jt_W @ J).sum(axis=0)
+        g = (Jt_W @ r[:, :, None])[:, :, 0].sum(axis=0)
+        if prior is not None:
+            d = T - prior[0]
+            d[2] = wrap_angle(d[2])
+            H = H + prior[1]
+            g = g + prior[1] @ d
         T = T - np.linalg.solve(H, g)
         T[2] = wrap_angle(T[2])
-    return T
+    return T, H
+
+
+def procrustes(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Least-squares rigid transform T with p ≈ T ⊕ q (unweighted, closed form).
+
+    p, q : shape (P, 2)  ->  shape (3,)
+    """
+    cp, cq = p.mean(axis=0), q.mean(axis=0)
+    a, b = q - cq, p - cp
+    th = np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(), (a * b).sum())
+    c, s = np.cos(th), np.sin(th)
+    t = cp - np.array([c * cq[0] - s * cq[1], s * cq[0] + c * cq[1]])
+    return np.array([t[0], t[1], wrap_angle(th)])
+
+
+class PointEvidence:
+    """Detections that give range and bearing but no relative heading (recorded data):
+    each pairs one robot's position seen in both frames (p in mine, q in the
+    neighbour's). A window of them fixes the transform by least squares once the
+    detected positions are spread out enough to define a rotation."""
+
+    def __init__(self, window: int = POINT_WINDOW) -> None:
+        self._pairs: deque[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = \
+            deque(maxlen=window)
+
+    def __len__(self) -> int:
+        return len(self._pairs)
+
+    def add(self, p: np.ndarray, q: np.ndarray, p_cov: np.ndarray, q_cov: np.ndarray) -> None:
+        """p, q : shape (2,) the same point in my frame and in the neighbour's;
+        p_cov, q_cov : shape (2, 2) their covariances."""
+        self._pairs.append((p, q, p_cov, q_cov))
+
+    def estimate(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The transform (neighbour's frame in mine) and its covariance, or None while
+        there are fewer than three pairs or their geometry is degenerate (the points
+        bunched together: no rotation is defined)."""
+        if len(self._pairs) < 3:
+            return None
+        p, q, p_covs, q_covs = (np.array(x) for x in zip(*self._pairs, strict=True))
+        if np.sqrt(max(np.linalg.eigvalsh(np.cov(q.T))[-1], 0.0)) < POINT_MIN_SPREAD:
+            return None
+        T, H = solve_rigid(procrustes(p, q), p, q, p_covs, q_covs)
+        return T, np.linalg.inv(H)
+
+    def ready(self) -> bool:
+        found = self.estimate()
+        return found is not None and bool(found[1][2, 2] <= ADOPT_SIGMA_HEADING**2
+                                          or len(self) >= ADOPT_MAX_DETECTIONS)

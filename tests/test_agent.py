@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -16,8 +18,9 @@ from agents.agent import (
     Received,
     Send,
 )
+from agents.se2 import compose
 from cslam.driver import LocalNetwork
-from protocol import ConsensusMsg, Report, decode, encode
+from protocol import ConsensusMsg, Report, SensorData, decode, encode
 from tests.factories import agent_config, scenario_text, sensor_data
 from world.scenario import parse_scenario
 from world.simulation import World
@@ -183,3 +186,34 @@ def test_two_robots_that_meet_merge_frames_and_maps() -> None:
     # Robot 2 now holds robot 1's landmarks too: the maps share most labels.
     shared = np.intersect1d(last[1].map_labels, last[2].map_labels)
     assert shared.size >= 0.8 * min(last[1].map_labels.size, last[2].map_labels.size)
+
+
+def _headingless(msg: SensorData) -> SensorData:
+    """The sensor data with relative headings not measured (as in recorded data)."""
+    return replace(msg, det=msg.det * np.array([1.0, 1.0, 0.0]),
+                   det_has_heading=np.zeros_like(msg.det_has_heading))
+
+
+@pytest.mark.parametrize("one_way", [False, True])
+def test_robots_merge_from_detections_without_heading(one_way: bool) -> None:
+    """Mutual headingless detections give the relative heading from the two bearings;
+    one-way ones (robot 1's detections dropped) are paired over a window."""
+    world = _small_world(2, steps=45, method="posterior", iterations=3)
+    net = LocalNetwork([world.agent_config(k) for k in world.robot_ids])
+    last: dict[int, Report] = {}
+    starts = {int(k): s for k, s in zip(world.info().robot_ids, world.info().starts,
+                                        strict=True)}
+    while (ws := world.step()) is not None:
+        sensor = {k: _headingless(m) for k, m in ws.sensor.items()}
+        if one_way:
+            m = sensor[1]
+            sensor[1] = replace(m, det_ids=m.det_ids[:0], det=m.det[:0],
+                                det_has_heading=m.det_has_heading[:0])
+        for rep in net.step(sensor):
+            last[rep.sender] = rep
+        truth = ws.truth
+    assert last[2].frame == 1 and last[2].mode == "multi"
+    # Robot 2's pose, mapped with robot 1's true start, is where robot 2 truly is.
+    est = compose(starts[1], last[2].pose)
+    true = truth.poses[truth.robot_ids.tolist().index(2)]
+    assert np.hypot(*(est[:2] - true[:2])) < 3.0

@@ -11,6 +11,7 @@ from hypothesis.extra.numpy import arrays
 from agents.frames import (
     ADOPT_SIGMA_HEADING,
     FrameTable,
+    PointEvidence,
     TransformEvidence,
     detection_transform,
     fuse_transform,
@@ -214,3 +215,36 @@ def test_transform_evidence_accumulates_until_ready() -> None:
     np.testing.assert_allclose(P9, P / 10)
     assert abs(wrap_angle(T[2] - np.pi)) < 0.1  # the mean across the +-pi seam
     assert ev.ready()
+
+
+def test_point_evidence_recovers_a_transform_from_headingless_detections() -> None:
+    rng = np.random.default_rng(31)
+    T = np.array([12.0, -4.0, 0.8])
+    ev = PointEvidence()
+    cov = np.eye(2) * 0.05**2
+    # The same robot position seen in both frames, at a few places along a drive.
+    a = np.linspace(0, np.pi, 8)
+    q = 10 * np.column_stack([np.cos(a), np.sin(a)])  # round a bend
+    for i, qi in enumerate(q):
+        ev.add(transform_points(T, qi) + rng.normal(0, 0.05, 2), qi, cov, cov)
+        if i < 2:
+            assert ev.estimate() is None  # fewer than three pairs
+    est = ev.estimate()
+    assert est is not None
+    assert close_pose(est[0], T, 0.1)
+    assert np.sqrt(est[1][2, 2]) < np.deg2rad(1.0) and ev.ready()
+
+
+def test_point_evidence_refuses_degenerate_geometry() -> None:
+    ev = PointEvidence()
+    for _ in range(10):  # the detected robot stood still: no rotation is defined
+        ev.add(np.array([3.0, 4.0]), np.array([1.0, 1.0]), np.eye(2), np.eye(2))
+    assert ev.estimate() is None and not ev.ready()
+    # Points on one line do define the rotation (a line has a direction).
+    T = np.array([1.0, 2.0, 0.5])
+    line = PointEvidence()
+    for x in range(10):
+        q = np.array([float(x), 0.0])
+        line.add(transform_points(T, q), q, np.eye(2) * 1e-4, np.eye(2) * 1e-4)
+    est = line.estimate()
+    assert est is not None and close_pose(est[0], T, 1e-6)
