@@ -35,7 +35,7 @@ from agents.consensus import (
     state_change,
     weight_consensus_weights,
 )
-from agents.fastslam import FilterParams, observe, predict, resample_if_needed
+from agents.fastslam import FilterParams, resample_if_needed, slam_step
 from agents.frames import (
     TABLE_COV,
     FrameTable,
@@ -304,11 +304,9 @@ class Agent:
 
     def _slam_step(self, sense: SensorData) -> None:
         """Single-robot FastSLAM: predict, observe, resample (Algorithm 2, line 3)."""
-        ps = self.ps
         # Controls are in the robot's body frame, so prediction works in any frame.
-        ps.poses = predict(ps.poses, sense.dts, sense.controls, self.params, self.rng)
-        observe(ps, sense.obs, sense.obs_ids, self.params, self.robot, sense.t)
-        resample_if_needed(ps, self.params, self.rng)
+        slam_step(self.ps, sense.dts, sense.controls, sense.obs, sense.obs_ids, self.params,
+                  self.rng, self.robot, sense.t)
 
     @property
     def _iterations(self) -> int:

@@ -37,6 +37,7 @@ class FilterParams:
     known: bool
     resample_ess: float
     resampler: Callable[[np.ndarray, np.random.Generator], np.ndarray]
+    proposal: str = "fastslam1"  # or "fastslam2"
 
     @classmethod
     def from_config(cls, cfg: AgentConfig) -> FilterParams:
@@ -66,35 +67,85 @@ class FilterParams:
 
 def predict(poses: np.ndarray, dts: np.ndarray, controls: np.ndarray, p: FilterParams,
             rng: np.random.Generator) -> np.ndarray:
-    """Sample x_t ~ p(x_t | x_t-1, u_t) (13) through all control steps of a timestep.
-
-    Each control step gets its own noise draw. The heading change of a step depends on
-    the controls only, so the whole sequence is integrated with cumulative sums.
-    Bicycle (37): x += v dt cos(G + th), th += v dt sin(G) / h. Unicycle: x += v dt cos th,
-    th += w dt.
+    """Sample x_t ~ p(x_t | x_t-1, u_t) (13) through all control steps of a timestep,
+    each control step with its own noise draw.
 
     poses : shape (N, 3);  dts : shape (S,);  controls : shape (S, 2)  ->  shape (N, 3)
     """
-    steps = dts.shape[0]
-    if steps == 0:
+    if dts.shape[0] == 0:
         return poses
-    noise = rng.standard_normal((poses.shape[0], steps, 2))
+    noise = rng.standard_normal((poses.shape[0], dts.shape[0], 2))
     v = controls[None, :, 0] + p.sigma_v * noise[..., 0]  # (N, S)
     turn = controls[None, :, 1] + p.sigma_turn * noise[..., 1]
+    return integrate(poses, v, turn, dts, p)[0]
+
+
+def integrate(poses: np.ndarray, v: np.ndarray, turn: np.ndarray, dts: np.ndarray,
+              p: FilterParams) -> tuple[np.ndarray, np.ndarray]:
+    """Drive every particle through a sequence of controls. The heading change of a step
+    depends on the controls only, so the sequence is integrated with cumulative sums.
+    Bicycle (37): x += v dt cos(G + th), th += v dt sin(G) / h. Unicycle: x += v dt cos th,
+    th += w dt.
+
+    poses : shape (N, 3);  v, turn : shape (N, S) or (S,);  dts : shape (S,)
+    ->  final poses (N, 3), and the direction of travel at each step (N, S)
+    """
     if p.motion_model == "bicycle":
         dth = v * dts * np.sin(turn) / p.wheelbase
         offset = turn
     else:
         dth = turn * dts
         offset = 0.0
+    dth = np.broadcast_to(dth, (poses.shape[0], dts.shape[0]))
     cum = np.cumsum(dth, axis=1)
-    th_before = poses[:, 2:3] + cum - dth  # heading at the start of each step
+    course = poses[:, 2:3] + cum - dth + offset  # heading at each step's start, plus steer
     step = v * dts
     out = np.empty_like(poses)
-    out[:, 0] = poses[:, 0] + (step * np.cos(th_before + offset)).sum(axis=1)
-    out[:, 1] = poses[:, 1] + (step * np.sin(th_before + offset)).sum(axis=1)
+    out[:, 0] = poses[:, 0] + (step * np.cos(course)).sum(axis=1)
+    out[:, 1] = poses[:, 1] + (step * np.sin(course)).sum(axis=1)
     out[:, 2] = wrap_angle(poses[:, 2] + cum[:, -1])
-    return out
+    return out, course
+
+
+def predict_moments(poses: np.ndarray, dts: np.ndarray, controls: np.ndarray,
+                    p: FilterParams) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (noise-free controls) and covariance (linearised, all control steps' noise)
+    of the predicted poses: the motion prior of the FastSLAM 2.0 proposal.
+
+    poses : shape (N, 3);  dts : shape (S,);  controls : shape (S, 2)
+    ->  mean shape (N, 3), covariance shape (N, 3, 3)
+    """
+    n = poses.shape[0]
+    floor = 1e-9 * np.eye(3)  # keeps the covariance invertible without controls or noise
+    if dts.shape[0] == 0:
+        return poses.copy(), np.broadcast_to(floor, (n, 3, 3)).copy()
+    v, turn = controls[:, 0], controls[:, 1]
+    mean, course = integrate(poses, v, turn, dts, p)
+    c, s = np.cos(course), np.sin(course)  # (N, S)
+    step = v * dts
+    # Sums over the later steps, sum_{s' > s} v dt sin/cos(course): how a heading change
+    # at step s moves the end position.
+    tail_s = np.cumsum((step * s)[:, ::-1], axis=1)[:, ::-1] - step * s
+    tail_c = np.cumsum((step * c)[:, ::-1], axis=1)[:, ::-1] - step * c
+    J = np.zeros((n, 3, 2 * dts.shape[0]))  # d(final pose) / d(v_s, turn_s)
+    if p.motion_model == "bicycle":
+        dth_dv = dts * np.sin(turn) / p.wheelbase
+        dth_dg = v * dts * np.cos(turn) / p.wheelbase
+        J[:, 0, 0::2] = dts * c - dth_dv * tail_s
+        J[:, 1, 0::2] = dts * s + dth_dv * tail_c
+        J[:, 2, 0::2] = dth_dv
+        J[:, 0, 1::2] = -step * s - dth_dg * tail_s
+        J[:, 1, 1::2] = step * c + dth_dg * tail_c
+        J[:, 2, 1::2] = dth_dg
+    else:
+        J[:, 0, 0::2] = dts * c
+        J[:, 1, 0::2] = dts * s
+        J[:, 0, 1::2] = -dts * tail_s
+        J[:, 1, 1::2] = dts * tail_c
+        J[:, 2, 1::2] = dts
+    noise = np.tile([p.sigma_v**2, p.sigma_turn**2], dts.shape[0])
+    cov = (J * noise) @ np.swapaxes(J, 1, 2) + floor
+    return mean, 0.5 * (cov + np.swapaxes(cov, 1, 2))
 
 
 # --- measurement model -------------------------------------------------------------------
@@ -227,13 +278,15 @@ def _unique_per_particle(slot: np.ndarray, score: np.ndarray) -> np.ndarray:
     return out
 
 
-def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams) -> Association:
+def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams,
+                      pose_cov: np.ndarray | None = None) -> Association:
     """Per-particle maximum-likelihood association (15) with two gates: an observation
     updates the most likely landmark whose Mahalanobis distance is below ``gate_known``;
     it creates a landmark when every distance exceeds ``gate_new``; in between it is
-    ambiguous and ignored.
+    ambiguous and ignored. With ``pose_cov`` (the FastSLAM 2.0 motion prior) the pose's
+    uncertainty is part of the innovation covariance: S += G P G^T.
 
-    obs : shape (Z, 2)
+    obs : shape (Z, 2);  pose_cov : shape (N, 3, 3) or None
     """
     n, z_count = ps.n, obs.shape[0]
     width = ps.width
@@ -248,9 +301,15 @@ def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams) -> Asso
         return Association(slot, np.ones((n, z_count), bool), cols,
                            np.zeros((n, cols.size), bool))
     valid = near_range[:, cols]  # (N, W)
-    zhat, _, S = observation_model(ps.poses[:, None, :], ps.means[:, cols], ps.covs[:, cols],
+    zhat, H, S = observation_model(ps.poses[:, None, :], ps.means[:, cols], ps.covs[:, cols],
                                    p.R)
     s00, s01, s11 = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]
+    if pose_cov is not None:
+        G = np.zeros((*H.shape[:2], 2, 3))  # d h / d pose
+        G[..., :2] = -H
+        G[..., 1, 2] = -1.0
+        GPG = G @ pose_cov[:, None] @ np.swapaxes(G, -1, -2)
+        s00, s01, s11 = s00 + GPG[..., 0, 0], s01 + GPG[..., 0, 1], s11 + GPG[..., 1, 1]
     det = s00 * s11 - s01 * s01
     # Innovations of every observation against every candidate, per particle: (N, Z, W).
     nu_r = obs[None, :, None, 0] - zhat[:, None, :, 0]
@@ -288,15 +347,28 @@ class ObserveStats:
     deleted: int  # landmarks removed by the existence counters
 
 
+def associate(ps: ParticleSet, obs: np.ndarray, obs_ids: np.ndarray, p: FilterParams,
+              pose_cov: np.ndarray | None = None) -> Association:
+    """Per-particle data association at the particles' current poses."""
+    return associate_known(ps, obs_ids) if p.known else associate_unknown(ps, obs, p, pose_cov)
+
+
 def observe(ps: ParticleSet, obs: np.ndarray, obs_ids: np.ndarray, p: FilterParams,
             robot: int, t: int) -> ObserveStats:
-    """Update the particle set in place with one timestep's observations: associate,
-    update the landmark EKFs, weigh (14), create new landmarks, and (unknown association)
-    drop landmarks that were expected but not seen often enough.
+    """FastSLAM 1.0 update, in place, with one timestep's observations: associate, update
+    the landmark EKFs, weigh (14), create new landmarks, and (unknown association) drop
+    landmarks that were expected but not seen often enough.
 
     obs : shape (Z, 2) range, bearing;  obs_ids : shape (Z,) true ids (known mode)
     """
-    assoc = associate_known(ps, obs_ids) if p.known else associate_unknown(ps, obs, p)
+    return update_map(ps, associate(ps, obs, obs_ids, p), obs, obs_ids, p, robot, t,
+                      weigh=True)
+
+
+def update_map(ps: ParticleSet, assoc: Association, obs: np.ndarray, obs_ids: np.ndarray,
+               p: FilterParams, robot: int, t: int, weigh: bool) -> ObserveStats:
+    """Apply an association at the particles' poses: EKF updates, new landmarks,
+    existence counts and, if ``weigh``, the FastSLAM 1.0 weights (14)."""
     n_idx, z_idx = np.nonzero(assoc.slot >= 0)
     cols = assoc.slot[n_idx, z_idx]
     loglik = np.zeros(0)
@@ -305,13 +377,12 @@ def observe(ps: ParticleSet, obs: np.ndarray, obs_ids: np.ndarray, p: FilterPara
                                          ps.covs[n_idx, cols], obs[z_idx], p.R)
         ps.means[n_idx, cols] = means
         ps.covs[n_idx, cols] = covs
-    # w_t = w_t-1 p(z_t | x_t, m) (14), in logs; an unexplained observation costs p0.
-    gain = np.zeros(ps.n)
-    np.add.at(gain, n_idx, loglik)
-    if not p.known:
-        gain += p.log_p0 * (obs.shape[0] - np.bincount(n_idx, minlength=ps.n))
-    ps.log_w = ps.log_w + gain
-    ps.normalise()
+    if weigh:
+        # w_t = w_t-1 p(z_t | x_t, m) (14), in logs; an unexplained observation costs p0.
+        gain = np.zeros(ps.n)
+        np.add.at(gain, n_idx, loglik)
+        ps.log_w = ps.log_w + gain + _unexplained(p, obs.shape[0], n_idx, ps.n)
+        ps.normalise()
 
     deleted = 0
     if not p.known and assoc.cols.size:
@@ -323,6 +394,67 @@ def observe(ps: ParticleSet, obs: np.ndarray, obs_ids: np.ndarray, p: FilterPara
         labels = obs_ids[new_z].astype(np.int64) if p.known else mint_labels(robot, t, new_z)
         ps.insert(new_n, means, covs, labels, 1)
     return ObserveStats(int(n_idx.size), int(new_n.size), deleted)
+
+
+def _unexplained(p: FilterParams, z_count: int, n_idx: np.ndarray, n: int) -> np.ndarray:
+    """Log weight charged per particle for the observations it associated with nothing
+    (unknown association only: with known ids every particle sees the same new ones)."""
+    if p.known:
+        return np.zeros(n)
+    return p.log_p0 * (z_count - np.bincount(n_idx, minlength=n))
+
+
+def observe_fastslam2(ps: ParticleSet, dts: np.ndarray, controls: np.ndarray,
+                      obs: np.ndarray, obs_ids: np.ndarray, p: FilterParams,
+                      rng: np.random.Generator, robot: int, t: int) -> ObserveStats:
+    """FastSLAM 2.0 (Montemerlo et al. 2003): the pose is drawn from a proposal refined
+    by the observations, then the map is updated at the drawn pose.
+
+    With the motion prior N(x̂, P) and, per associated observation, the innovation
+    nu = z - h(x̂, m), its pose Jacobian G and covariance S = H Sigma H^T + R:
+        A = P^-1 + sum G^T S^-1 G,  b = sum G^T S^-1 nu,  x ~ N(x̂ + A^-1 b, A^-1),
+    and the weight is the likelihood of all innovations under the predicted pose,
+    N(nu; 0, G P G^T + S), here through the matrix determinant lemma and Woodbury:
+        log w += -1/2 (sum nu^T S^-1 nu - b^T A^-1 b) - 1/2 (sum log|2 pi S| + log|P| + log|A|).
+
+    dts : shape (S,);  controls : shape (S, 2);  obs : shape (Z, 2);  obs_ids : shape (Z,)
+    """
+    mean, P = predict_moments(ps.poses, dts, controls, p)
+    ps.poses = mean
+    assoc = associate(ps, obs, obs_ids, p, P)
+    n_idx, z_idx = np.nonzero(assoc.slot >= 0)
+    cols = assoc.slot[n_idx, z_idx]
+    P_inv = np.linalg.inv(P)
+    A = P_inv.copy()
+    b = np.zeros((ps.n, 3))
+    quad = np.zeros(ps.n)
+    logdet_S = np.zeros(ps.n)
+    if n_idx.size:
+        zhat, H, S = observation_model(mean[n_idx], ps.means[n_idx, cols],
+                                       ps.covs[n_idx, cols], p.R)
+        nu = obs[z_idx] - zhat
+        nu[:, 1] = wrap_angle(nu[:, 1])
+        G = np.zeros((n_idx.size, 2, 3))  # d h / d pose
+        G[:, :, :2] = -H
+        G[:, 1, 2] = -1.0
+        S_inv = np.linalg.inv(S)
+        GtS = np.swapaxes(G, 1, 2) @ S_inv  # (K, 3, 2)
+        np.add.at(A, n_idx, GtS @ G)
+        np.add.at(b, n_idx, (GtS @ nu[:, :, None])[:, :, 0])
+        np.add.at(quad, n_idx, np.einsum("ki,kij,kj->k", nu, S_inv, nu))
+        np.add.at(logdet_S, n_idx, np.log(np.linalg.det(2 * np.pi * S)))
+    cov = np.linalg.inv(A)
+    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    shift = (cov @ b[:, :, None])[:, :, 0]
+    drawn = mean + shift + (np.linalg.cholesky(cov) @ rng.standard_normal((ps.n, 3, 1)))[..., 0]
+    drawn[:, 2] = wrap_angle(drawn[:, 2])
+    _, logdet_P = np.linalg.slogdet(P)
+    _, logdet_A = np.linalg.slogdet(A)
+    loglik = -0.5 * (quad - (b * shift).sum(axis=1)) - 0.5 * (logdet_S + logdet_P + logdet_A)
+    ps.log_w = ps.log_w + loglik + _unexplained(p, obs.shape[0], n_idx, ps.n)
+    ps.normalise()
+    ps.poses = drawn
+    return update_map(ps, assoc, obs, obs_ids, p, robot, t, weigh=False)
 
 
 def _update_existence(ps: ParticleSet, assoc: Association, n_idx: np.ndarray,
@@ -354,3 +486,17 @@ def resample_if_needed(ps: ParticleSet, p: FilterParams, rng: np.random.Generato
         return False
     ps.select(p.resampler(w, rng))
     return True
+
+
+def slam_step(ps: ParticleSet, dts: np.ndarray, controls: np.ndarray, obs: np.ndarray,
+              obs_ids: np.ndarray, p: FilterParams, rng: np.random.Generator, robot: int,
+              t: int) -> ObserveStats:
+    """One single-robot timestep: predict and update with the configured proposal, then
+    resample when the effective sample size is low."""
+    if p.proposal == "fastslam2":
+        stats = observe_fastslam2(ps, dts, controls, obs, obs_ids, p, rng, robot, t)
+    else:
+        ps.poses = predict(ps.poses, dts, controls, p, rng)
+        stats = observe(ps, obs, obs_ids, p, robot, t)
+    resample_if_needed(ps, p, rng)
+    return stats

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -13,12 +15,17 @@ from agents.fastslam import (
     observation_model,
     observe,
     predict,
+    predict_moments,
     resample_if_needed,
+    slam_step,
 )
 from agents.linalg import inv2
 from agents.particles import ParticleSet, find_slots, mint_labels
 from agents.resampling import effective_sample_size, stratified, systematic
-from tests.factories import agent_config, random_particles
+from cslam.metrics import map_metrics, points_to_world
+from tests.factories import agent_config, random_particles, scenario_text
+from world.scenario import parse_scenario
+from world.simulation import World
 
 
 def params(**overrides: object) -> FilterParams:
@@ -223,3 +230,45 @@ def test_unknown_observation_creates_shared_labels_and_prunes_unseen() -> None:
         observe(ps, obs[:1], np.full(1, -1, np.int32), p, robot=2, t=t)
     assert (ps.n_used == 1).all()
     assert (ps.labels[:, 0] == mint_labels(2, 7, np.array([0]))).all()
+
+
+@pytest.mark.parametrize("model", ["bicycle", "unicycle"])
+def test_predicted_moments_match_sampled_motion(model: str) -> None:
+    p = params(motion_model=model)
+    dts, ctr = np.full(8, 0.025), np.tile([3.0, 0.2], (8, 1))
+    x0 = np.tile([1.0, 2.0, 0.7], (100_000, 1))
+    drawn = predict(x0, dts, ctr, p, np.random.default_rng(0))
+    mean, cov = predict_moments(x0[:1], dts, ctr, p)
+    noise_free = predict(x0[:1], dts, ctr, params(motion_model=model, sigma_v=0.0,
+                                                  sigma_turn=0.0), np.random.default_rng(0))
+    np.testing.assert_allclose(mean, noise_free, atol=1e-12)
+    np.testing.assert_allclose(np.cov(drawn.T), cov[0], rtol=0.12, atol=2e-5)
+
+
+def _slam_errors(proposal: str, seed: int) -> float:
+    """Final map error of one robot on a low-noise scenario (sensor far better than the
+    odometry), run with the given proposal."""
+    extra = "[sensor]\nsigma_range = 0.02\nsigma_bearing_deg = 0.1"
+    sc = parse_scenario(scenario_text(robots=1, steps=250, seed=seed, method="single",
+                                      association="known", extra=extra), "low.toml")
+    world = World(sc, "t")
+    cfg = world.agent_config(1)
+    p = replace(FilterParams.from_config(cfg), proposal=proposal)
+    ps, rng = ParticleSet.empty(cfg.particles), np.random.default_rng(seed)
+    while (ws := world.step()) is not None:
+        m = ws.sensor[1]
+        slam_step(ps, m.dts, m.controls, m.obs, m.obs_ids, p, rng, 1, m.t)
+    b = ps.best()
+    used = ps.labels[b] >= 0
+    start = world.info().starts[0]
+    return map_metrics(points_to_world(start, ps.means[b, used]), world.info().landmarks,
+                       5.0).mean_error
+
+
+def test_fastslam2_beats_fastslam1_where_the_sensor_outclasses_the_odometry() -> None:
+    """With a sensor far more precise than the motion model, FastSLAM 1.0 samples poses
+    the observations then almost all reject (its particles degenerate); FastSLAM 2.0
+    draws them from the observation-refined proposal."""
+    one = np.mean([_slam_errors("fastslam1", s) for s in (1, 2, 3)])
+    two = np.mean([_slam_errors("fastslam2", s) for s in (1, 2, 3)])
+    assert two < 0.05 and two < 0.5 * one
