@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -22,22 +23,16 @@ from agents.fastslam import FilterParams, observe, predict, resample_if_needed
 from agents.particles import ParticleSet
 from agents.se2 import wrap_angle
 from protocol import AgentConfig, SensorData, encode
+from world.scenario import load_scenario
+from world.simulation import World
 
 OBSERVED = 10  # landmarks in range at the benchmark's map density
 STEPS = 40
 
 
 def config(**kw: object) -> AgentConfig:
-    base: dict[str, object] = dict(
-        run="bench", sender=0, robot=1, seed=1, method="posterior", iterations=1,
-        tolerance=0.0, particles=25, resample_ess=0.5, resampler="systematic",
-        association="unknown", motion_model="bicycle", wheelbase=4.0, sigma_v=1.0,
-        sigma_turn=np.deg2rad(10), sensor_range=30.0, sensor_fov=2 * np.pi - 1e-6,
-        sigma_range=1.0, sigma_bearing=np.deg2rad(10), detect_sigma_range=0.5,
-        detect_sigma_bearing=np.deg2rad(2), detect_sigma_heading=np.deg2rad(5),
-        gate_known=9.21, gate_new=13.82, map_gate=9.21)
-    base.update(kw)
-    return AgentConfig(**base)  # type: ignore[arg-type]
+    """The paper scenario's agent configuration with some fields replaced."""
+    return replace(World(load_scenario("paper"), "bench").agent_config(1), **kw)
 
 
 def mapped_particles(n: int, landmarks: np.ndarray, rng: np.random.Generator) -> ParticleSet:
@@ -88,7 +83,7 @@ def consensus_iteration_ms(n: int, method: str) -> float:
     landmarks = rng.uniform(0, 100, (100, 2))
     agents = []
     for k in (1, 2):
-        a = Agent(config(robot=k, particles=n, iterations=1000, association="known",
+        a = Agent(config(robot=k, particles=n, iterations=1000, tolerance=0.0, association="known",
                          method=method))
         a.ps = mapped_particles(n, landmarks, rng)
         a.ps.log_w = rng.normal(0, 1, n)
