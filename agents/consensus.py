@@ -95,7 +95,8 @@ def align_labels(labels: np.ndarray, other: np.ndarray) -> np.ndarray:
 
 def _gather(arr: np.ndarray, view: NeighbourView, width: int) -> np.ndarray:
     """The paired neighbour particle's value for each of our first ``width`` slots
-    (garbage where ``align`` is -1).  arr : shape (N', C', ...)  ->  shape (N, width, ...)
+    (another of its slots where ``align`` is -1; callers mask those, and skip a
+    neighbour with no aligned slot at all).  arr : shape (N', C', ...)  ->  shape (N, width, ...)
     """
     n_theirs, c_theirs = arr.shape[:2]
     flat = arr.reshape((n_theirs * c_theirs, *arr.shape[2:]))
@@ -129,10 +130,13 @@ def fuse_landmarks(ps: ParticleSet, views: list[NeighbourView], self_weight: flo
     # Weights sum to one, so Y = Y_own + sum_j w_j [j has it] (Y_j - Y_own).
     acc = [c.copy() for c in own]
     for v in views:
-        w = v.weight * ((v.align[:, :width] >= 0) & mine)
-        theirs = _information(_gather(v.means, v, width), _gather(v.covs, v, width))
+        has = (v.align[:, :width] >= 0) & mine
+        if not has.any():
+            continue
+        with np.errstate(divide="ignore", invalid="ignore"):  # unaligned slots: masked
+            theirs = _information(_gather(v.means, v, width), _gather(v.covs, v, width))
         for total, o, t in zip(acc, own, theirs, strict=True):
-            total += w * (t - o)
+            total += np.where(has, v.weight * (t - o), 0.0)
     yxx, yxy, yyy, yx, yy = acc
     det = yxx * yyy - yxy * yxy
     sxx, sxy, syy = yyy / det, -yxy / det, yxx / det
@@ -214,6 +218,8 @@ def cross_log_likelihood(ps: ParticleSet, view: NeighbourView) -> np.ndarray:
     if width == 0:
         return np.zeros(ps.n)
     has = (view.align[:, :width] >= 0) & (ps.labels[:, :width] >= 0)
+    if not has.any():
+        return np.zeros(ps.n)
     d = ps.means[:, :width] - _gather(view.means, view, width)
     S_inv, _ = inv2(ps.covs[:, :width] + _gather(view.covs, view, width))
     return np.where(has, -0.5 * mahalanobis2(d, S_inv), 0.0).sum(axis=1)

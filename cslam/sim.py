@@ -9,20 +9,21 @@ from pathlib import Path
 
 from cslam.driver import LocalNetwork
 from cslam.recorder import Recorder
+from world.replay import load_world
 from world.scenario import Scenario
-from world.simulation import World
 
 
 def simulate(scenario: Scenario, out_dir: Path, *, run_id: str | None = None,
              on_step: Callable[[int], None] | None = None) -> dict:
-    """Run a scenario to the end, writing the results folder; return the summary.
+    """Run a scenario (simulated, or a dataset replayed) to the end, writing the results
+    folder; return the summary.
 
     ``on_step`` is called with each finished timestep (for progress display). If the
     run is interrupted, every finished timestep is already on disk and the summary is
     still written.
     """
     run = run_id or uuid.uuid4().hex[:8]
-    world = World(scenario, run)
+    world = load_world(scenario, run)
     network = LocalNetwork([world.agent_config(k) for k in world.robot_ids])
     started = time.perf_counter()
     with Recorder(out_dir) as recorder:

@@ -200,3 +200,16 @@ def test_unify_takes_the_smaller_label_and_drops_duplicates() -> None:
     assert sorted(ps.labels[1, :2].tolist()) == [4, 5]
     np.testing.assert_array_equal(relabel(np.array([1, 2, 3]), np.array([3]), np.array([0])),
                                   [1, 2, 0])
+
+
+def test_a_neighbour_without_landmarks_changes_nothing_but_weights() -> None:
+    mine = random_particles(4, 3, seed=2)
+    empty = ParticleSet.empty(4, capacity=0)
+    self_w, ws = metropolis_weights(1, np.array([1]))
+    v = view_of(mine, empty, ws[0])
+    before = mine.copy()
+    np.testing.assert_allclose(cross_log_likelihood(mine, v), 0.0)
+    fuse_landmarks(mine, [v], self_w)
+    assert add_missing_landmarks(mine, [v]) == 0
+    np.testing.assert_allclose(mine.means, before.means)
+    np.testing.assert_allclose(mine.covs, before.covs)

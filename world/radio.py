@@ -7,6 +7,8 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 from numpy.typing import ArrayLike
 
+from world.scenario import DropSpec
+
 NO_LINK, MUTUAL, ONE_WAY, RADIO_ONLY = 0, 1, 2, 3
 
 
@@ -53,3 +55,41 @@ def comm_types(links: ArrayLike, detects: ArrayLike) -> np.ndarray:
     seen = det.astype(np.int8) + det.T.astype(np.int8)  # 2 mutual, 1 one-way, 0 none
     kinds = np.choose(seen, [RADIO_ONLY, ONE_WAY, MUTUAL]).astype(np.int8)
     return np.where(linked, kinds, NO_LINK).astype(np.int8)
+
+
+class LinkDrops:
+    """The link drops of a world: scheduled ones (``[[drops]]``) and live ones."""
+
+    def __init__(self, robot_ids: Sequence[int], scheduled: Sequence[DropSpec],
+                 scenario: str) -> None:
+        self.robot_ids = list(robot_ids)
+        self._scheduled = list(scheduled)
+        self._scenario = scenario
+        self._live_pairs: set[frozenset[int]] = set()
+        self._live_isolated: set[int] = set()
+
+    def require(self, robot: int) -> None:
+        """Raise ``ValueError`` unless ``robot`` is one of the world's robots."""
+        if robot not in self.robot_ids:
+            known = ", ".join(map(str, self.robot_ids))
+            raise ValueError(f"no robot {robot} in scenario {self._scenario!r} "
+                             f"(robots: {known})")
+
+    def set(self, a: int, b: int | None, active: bool) -> None:
+        """Cut (``active``) or restore a live link drop: the link a-b, or with ``b``
+        None every link of a. Scheduled drops apply regardless."""
+        self.require(a)
+        if b is None:
+            (self._live_isolated.add if active else self._live_isolated.discard)(a)
+            return
+        self.require(b)
+        if a == b:
+            raise ValueError(f"a link joins two robots, got {a} and {b}")
+        pair = frozenset((a, b))
+        (self._live_pairs.add if active else self._live_pairs.discard)(pair)
+
+    def cuts(self, time: float) -> np.ndarray:
+        """Links cut at ``time`` (seconds), shape (K, K) bool, in ``robot_ids`` order."""
+        scheduled = [d.link for d in self._scheduled if d.start <= time < d.end]
+        live = [tuple(p) for p in self._live_pairs] + [(a,) for a in self._live_isolated]
+        return cut_mask(self.robot_ids, scheduled + live)

@@ -2,8 +2,14 @@
 
 Every key is optional but ``robots``; defaults are the paper's. The field defaults of
 the dataclasses below are the single source of those defaults, and each field's
-metadata says which values it accepts. Any problem raises ``ScenarioError`` whose text
-is one line naming the file and the key, e.g.
+metadata says which values it accepts.
+
+A dataset scenario has a ``[dataset]`` table instead of ``[[robots]]``: it replays a
+recording (``world.replay``), whose robots and landmarks it takes, and the keys its file
+does not give take the dataset kind's defaults (``DATASET_DEFAULTS``), not the paper's.
+
+Any problem raises ``ScenarioError`` whose text is one line naming the file and the
+key, e.g.
 ``my.toml: [motion] wheelbase: expected a number > 0, got -1`` (``robots[0]`` is the
 first ``[[robots]]`` table).
 
@@ -19,7 +25,7 @@ import json
 import math
 import re
 import tomllib
-from dataclasses import MISSING, Field, asdict, dataclass, field, fields
+from dataclasses import MISSING, Field, asdict, dataclass, field, fields, replace
 from importlib import resources
 from importlib.resources.abc import Traversable
 from pathlib import Path
@@ -32,6 +38,12 @@ from protocol.messages import ASSOCIATIONS, METHODS, MOTION_MODELS, RESAMPLERS
 MAX_ROBOT_ID = 1 << 20
 MAX_LANDMARKS = 100_000
 DEFAULT_LANDMARKS = 100  # drawn from the seed when [world] lists none
+DATASET_KINDS = ("mrclam",)
+# MRCLAM noise defaults (see DATASET_DEFAULTS)
+MRCLAM_SIGMA_V = 0.03  # m/s, per control step
+MRCLAM_SIGMA_TURN_DEG = 10.0  # deg/s, per control step
+MRCLAM_SIGMA_RANGE = 0.15  # m
+MRCLAM_SIGMA_BEARING_DEG = 2.0
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
@@ -134,6 +146,12 @@ class _Choice:
         return value
 
 
+def _text(value: Any) -> str:
+    if not (isinstance(value, str) and value.strip()):
+        raise _Invalid(f"expected a non-empty string, got {_show(value)}")
+    return value
+
+
 def _name(value: Any) -> str:
     if not (isinstance(value, str) and _NAME.fullmatch(value)):
         raise _Invalid("expected a name of at most 64 letters, digits, '_', '-' or '.', "
@@ -205,7 +223,12 @@ class WorldSpec:
 
 @dataclass(frozen=True)
 class MotionSpec:
-    """Robot motion (eq. 37) and its waypoint controller; angles in degrees."""
+    """Robot motion and its waypoint controller; angles in degrees.
+
+    ``bicycle`` (eq. 37, the simulation): controls (v, steering angle), noise ``sigma_v``
+    and ``sigma_steer_deg``. ``unicycle`` (recorded data): controls (v, angular velocity),
+    noise ``sigma_v`` and ``sigma_turn_deg`` (deg/s). The noise sigmas are what each
+    agent's filter adds to every control step."""
 
     model: str = _rule("bicycle", _Choice(MOTION_MODELS))
     wheelbase: float = _rule(4.0, _Real(0, low_open=True))
@@ -214,7 +237,8 @@ class MotionSpec:
     max_steer_deg: float = _rule(30.0, _Real(0, 90, low_open=True, high_open=True))
     steer_rate_deg: float = _rule(20.0, _Real(0, low_open=True))  # per second
     sigma_v: float = _rule(1.0, _Real(0))
-    sigma_steer_deg: float = _rule(10.0, _Real(0))
+    sigma_steer_deg: float = _rule(10.0, _Real(0))  # bicycle: steering angle noise
+    sigma_turn_deg: float = _rule(10.0, _Real(0))  # unicycle: angular velocity noise, per s
 
 
 @dataclass(frozen=True)
@@ -298,6 +322,52 @@ class DropSpec:
     end: float = _required(_Real(0))
 
 
+@dataclass(frozen=True)
+class DatasetSpec:
+    """A recorded dataset replayed instead of a simulation (``world.replay``).
+
+    ``path`` is its folder (in a scenario file, relative to the file's folder). Links:
+    ``radio_range`` 0 links every two robots at strength 1, else the strength is
+    ``max(0, 1 - d / radio_range)`` from the true distance d. ``duration`` 0 replays the
+    whole recording, else its first ``duration`` seconds. The timestep is
+    ``[sensor] period``; the robots and landmarks are the dataset's."""
+
+    path: str = _required(_text)
+    kind: str = _rule("mrclam", _Choice(DATASET_KINDS))
+    radio_range: float = _rule(0.0, _Real(0))
+    duration: float = _rule(0.0, _Real(0))
+
+
+DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
+    "mrclam": {
+        # the whole recording (900 s is 4500 timesteps of 0.2 s)
+        "steps": 1_000_000,
+        # iRobot Create, commands at ~67 Hz. Over 0.2 s the commanded motion differs
+        # from the true one by ~3 mm forward and ~1.2 deg in heading (std; the true
+        # turns lag the commands); dead reckoning from the true start ends 1-4 rad off
+        # in heading (3-5 % of the turning) and 1.7-4.3 m RMS off in position after
+        # the 884 s of Dataset 6. Per control step (~0.015 s)
+        # these sigmas add ~1.6 mm and ~0.5 deg per 0.2 s: about half the spread, which
+        # did best with 25 particles on Dataset 6 (known association, `single`: twice
+        # the sigmas gave a ~10 % larger mean ATE over 4 seeds, 40 deg/s twice the ATE)
+        "motion": {"model": "unicycle", "sigma_v": MRCLAM_SIGMA_V,
+                   "sigma_turn_deg": MRCLAM_SIGMA_TURN_DEG},
+        # Dataset 6 measured against the ground truth: robust spread (1.48 MAD) 0.13 m
+        # in range, 0.5 deg in bearing (0.1 m and 0.4 deg for robots), heavy tails
+        # (95 % within 0.4 m and 1.8 deg), plus the motion between a measurement and
+        # its timestep (up to P/2); ranges 0.9-8.6 m, bearings within +-0.59 rad
+        "sensor": {"max_range": 10.0, "fov_deg": 70.0, "period": 0.2,
+                   "sigma_range": MRCLAM_SIGMA_RANGE,
+                   "sigma_bearing_deg": MRCLAM_SIGMA_BEARING_DEG},
+        "detect": {"max_range": 10.0, "fov_deg": 70.0, "sigma_range": MRCLAM_SIGMA_RANGE,
+                   "sigma_bearing_deg": MRCLAM_SIGMA_BEARING_DEG},
+        # landmarks stand 0.15-0.3 m apart in places
+        "evaluation": {"match_gate": 1.0},
+    },
+}
+"""Defaults of a dataset scenario, by kind: what its file does not give."""
+
+
 _SECTIONS: dict[str, type] = {
     "world": WorldSpec, "motion": MotionSpec, "sensor": SensorSpec, "detect": DetectSpec,
     "radio": RadioSpec, "filter": FilterSpec, "evaluation": EvaluationSpec,
@@ -323,19 +393,28 @@ class Scenario:
     consensus: ConsensusSpec = field(default_factory=ConsensusSpec)
     robots: tuple[RobotSpec, ...] = ()
     drops: tuple[DropSpec, ...] = ()
+    dataset: DatasetSpec | None = None  # a replay; then robots and landmarks are empty
 
     def with_overrides(self, *, method: str | None = None, iterations: int | None = None,
                        particles: int | None = None, steps: int | None = None,
-                       seed: int | None = None, association: str | None = None) -> Scenario:
-        """A copy with the given values replaced, validated like a file."""
+                       seed: int | None = None, association: str | None = None,
+                       duration: float | None = None) -> Scenario:
+        """A copy with the given values replaced, validated like a file. ``duration``
+        (seconds, 0: all) is that of a dataset scenario's replay."""
+        origin = f"{self.name} (overrides)"
         data = asdict(self)
+        if data["dataset"] is None:
+            if duration is not None:
+                raise _fail(origin, "[dataset] duration", "only a dataset scenario has one")
+            del data["dataset"]
         for section, key, value in (("consensus", "method", method),
                                     ("consensus", "iterations", iterations),
                                     ("filter", "particles", particles), (None, "steps", steps),
-                                    (None, "seed", seed), (None, "association", association)):
+                                    (None, "seed", seed), (None, "association", association),
+                                    ("dataset", "duration", duration)):
             if value is not None:
                 (data if section is None else data[section])[key] = value
-        return _build(data, f"{self.name} (overrides)")
+        return _build(data, origin)
 
 
 # --- reading --------------------------------------------------------------------------------
@@ -397,11 +476,18 @@ def _check_points(points: tuple[tuple[float, ...], ...], size: tuple[float, floa
             raise _fail(origin, f"{where}[{i}]", _outside(size, p))
 
 
-def _world(table: Any, seed: int, origin: str) -> WorldSpec:
-    """``[world]``: size, and landmarks listed or drawn (``landmark_count``) from seed."""
+def _world(table: Any, seed: int, origin: str, replay: bool) -> WorldSpec:
+    """``[world]``: size, and landmarks listed or drawn (``landmark_count``) from seed;
+    none in a ``replay`` (the dataset has them)."""
     values = _fields(WorldSpec, table, origin, "[world]", "[world] ",
                      extra=("landmark_count",))
     size = values["size"]
+    if replay:
+        for key in ("landmarks", "landmark_count"):
+            if table.get(key):
+                raise _fail(origin, f"[world] {key}", "a dataset scenario takes its "
+                            "landmarks from the dataset")
+        return WorldSpec(size=size)
     if "landmarks" in table:
         if "landmark_count" in table:
             raise _fail(origin, "[world] landmark_count",
@@ -439,13 +525,15 @@ def _robots(value: Any, size: tuple[float, float], origin: str) -> tuple[RobotSp
     return tuple(robots)
 
 
-def _drops(value: Any, ids: list[int], origin: str) -> tuple[DropSpec, ...]:
+def _drops(value: Any, ids: list[int] | None, origin: str) -> tuple[DropSpec, ...]:
+    """The ``[[drops]]``; their robots must be in ``ids`` unless that is None (a
+    dataset's robots, checked when it is read)."""
     drops = []
     for i, table in enumerate(_array_of_tables(value, origin, "drops")):
         where = f"drops[{i}]"
         drop = DropSpec(**_fields(DropSpec, table, origin, where, f"{where}."))
         for a in drop.link:
-            if a not in ids:
+            if ids is not None and a not in ids:
                 known = ", ".join(map(str, ids))
                 raise _fail(origin, f"{where}.link", f"robot {a} is not in robots ({known})")
         if len(drop.link) == 2 and drop.link[0] == drop.link[1]:
@@ -457,23 +545,54 @@ def _drops(value: Any, ids: list[int], origin: str) -> tuple[DropSpec, ...]:
     return tuple(drops)
 
 
+def _with_defaults(data: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """``data`` with the keys it lacks taken from ``defaults`` (tables key by key)."""
+    out = dict(data)
+    for key, value in defaults.items():
+        if isinstance(value, dict) and isinstance(out.get(key, {}), dict):
+            out[key] = {**value, **out.get(key, {})}
+        else:
+            out.setdefault(key, value)
+    return out
+
+
+def _dataset(data: dict[str, Any], origin: str) -> tuple[DatasetSpec, dict[str, Any]]:
+    """A dataset scenario's ``[dataset]``, and the document with the dataset's defaults
+    (``DATASET_DEFAULTS``) filled in."""
+    dataset = DatasetSpec(**_fields(DatasetSpec, data["dataset"], origin, "[dataset]",
+                                    "[dataset] "))
+    data = _with_defaults(data, DATASET_DEFAULTS[dataset.kind])
+    if data.get("robots"):
+        raise _fail(origin, "robots", "a dataset scenario takes its robots from the dataset")
+    return dataset, data
+
+
 def _build(data: dict[str, Any], origin: str) -> Scenario:
     """Validate a parsed TOML document (plain dicts and lists) into a Scenario."""
+    dataset = None
+    if "dataset" in data:
+        dataset, data = _dataset(data, origin)
     top = _fields(Scenario, {"name": _default_name(origin), **data}, origin, "", "",
-                  skip=(*_SECTIONS, "robots", "drops"))
-    world = _world(data.get("world", {}), top["seed"], origin)
+                  skip=(*_SECTIONS, "robots", "drops", "dataset"))
+    world = _world(data.get("world", {}), top["seed"], origin, dataset is not None)
     sections: dict[str, Any] = {"world": world}
     for key, cls in _SECTIONS.items():
         if key != "world":
             sections[key] = cls(**_fields(cls, data.get(key, {}), origin, f"[{key}]",
                                           f"[{key}] "))
+    if sections["filter"].gate_new < sections["filter"].gate_known:
+        raise _fail(origin, "[filter] gate_new", "expected a number >= gate_known "
+                    f"({sections['filter'].gate_known:g}), got {sections['filter'].gate_new:g}")
+    if dataset is not None:
+        if sections["motion"].model != "unicycle":
+            raise _fail(origin, "[motion] model", "a dataset replays unicycle odometry "
+                        f'(v, angular velocity), got "{sections["motion"].model}"')
+        drops = _drops(data.get("drops", []), None, origin)
+        return Scenario(**top, **sections, drops=drops, dataset=dataset)
     ratio = sections["sensor"].period / sections["motion"].dt
     if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
         raise _fail(origin, "[sensor] period", f"{sections['sensor'].period:g} is not a "
                     f"whole multiple of [motion] dt = {sections['motion'].dt:g}")
-    if sections["filter"].gate_new < sections["filter"].gate_known:
-        raise _fail(origin, "[filter] gate_new", "expected a number >= gate_known "
-                    f"({sections['filter'].gate_known:g}), got {sections['filter'].gate_new:g}")
     if "robots" not in data:
         raise _fail(origin, "robots", "missing (a scenario needs at least one [[robots]])")
     robots = _robots(data["robots"], world.size, origin)
@@ -484,6 +603,12 @@ def _build(data: dict[str, Any], origin: str) -> Scenario:
 def _default_name(origin: str) -> str:
     stem = Path(origin).stem
     return stem if _NAME.fullmatch(stem) else "scenario"
+
+
+def scenario_from_dict(data: dict[str, Any], origin: str) -> Scenario:
+    """A scenario from a document of plain dicts and lists, as ``tomllib`` reads one,
+    validated like a file; ``origin`` starts every error."""
+    return _build(data, origin)
 
 
 def parse_scenario(text: str, origin: str) -> Scenario:
@@ -508,8 +633,17 @@ def shipped_scenarios() -> list[str]:
                   if p.name.endswith(".toml"))
 
 
+def _relative_to(s: Scenario, folder: Path) -> Scenario:
+    """``s`` with a relative dataset path taken relative to ``folder``."""
+    if s.dataset is None or Path(s.dataset.path).is_absolute():
+        return s
+    return replace(s, dataset=replace(s.dataset, path=str(folder / s.dataset.path)))
+
+
 def load_scenario(source: str | Path) -> Scenario:
-    """Load a scenario file, or a shipped scenario by name (e.g. ``"paper"``)."""
+    """Load a scenario file, or a shipped scenario by name (e.g. ``"paper"``).
+
+    A relative ``[dataset] path`` in a file is relative to the file's folder."""
     path = Path(source)
     if path.is_file():
         origin = str(source)
@@ -519,7 +653,7 @@ def load_scenario(source: str | Path) -> Scenario:
             raise ScenarioError(f"{origin}: cannot read: {err.strerror}") from None
         except UnicodeDecodeError:
             raise ScenarioError(f"{origin}: not valid TOML: not UTF-8 text") from None
-        return parse_scenario(text, origin)
+        return _relative_to(parse_scenario(text, origin), path.parent)
     names = shipped_scenarios()
     if str(source) in names:
         shipped = _shipped_dir().joinpath(f"{source}.toml")
@@ -567,6 +701,8 @@ def dump_scenario(s: Scenario) -> str:
     lines += _toml_table({k: data[k] for k in ("name", "seed", "steps", "association")})
     for key in _SECTIONS:
         lines += ["", f"[{key}]", *_toml_table(data[key])]
+    if data["dataset"] is not None:
+        lines += ["", "[dataset]", *_toml_table(data["dataset"])]
     for key in ("robots", "drops"):
         for table in data[key]:
             lines += ["", f"[[{key}]]", *_toml_table(table)]

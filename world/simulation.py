@@ -20,7 +20,7 @@ import numpy as np
 
 from protocol.messages import WORLD_ID, AgentConfig, GroundTruth, SensorData, WorldInfo
 from world.motion import Controller, Drive, Pose, Route, drive, wrap
-from world.radio import cut_mask, link_strengths
+from world.radio import LinkDrops, link_strengths
 from world.scenario import Scenario, ScenarioError, dump_scenario
 from world.sensors import add_noise, in_view, polar, robot_detections
 
@@ -37,6 +37,39 @@ class WorldStep:
     sensor: dict[int, SensorData]
     truth: GroundTruth
     final: bool
+
+
+def agent_config(s: Scenario, run: str, robot: int) -> AgentConfig:
+    """The configuration of robot ``robot``'s agent in scenario ``s``; angles in
+    radians, the turn noise that of the motion model (steering angle or turn rate).
+
+    Raises ``ScenarioError`` when a noise the agents' filter divides by is zero."""
+    for where, value in (("[sensor] sigma_range", s.sensor.sigma_range),
+                         ("[sensor] sigma_bearing_deg", s.sensor.sigma_bearing_deg),
+                         ("[detect] sigma_range", s.detect.sigma_range),
+                         ("[detect] sigma_bearing_deg", s.detect.sigma_bearing_deg),
+                         ("[detect] sigma_heading_deg", s.detect.sigma_heading_deg)):
+        if value <= 0:
+            raise ScenarioError(f"{s.name}: {where}: the agents' filter needs a noise "
+                                f"> 0, got {value:g}")
+    m = s.motion
+    turn_deg = m.sigma_steer_deg if m.model == "bicycle" else m.sigma_turn_deg
+    return AgentConfig(
+        run=run, sender=WORLD_ID, robot=robot, seed=s.seed,
+        method=s.consensus.method, iterations=s.consensus.iterations,
+        tolerance=s.consensus.tolerance, particles=s.filter.particles,
+        resample_ess=s.filter.resample_ess, resampler=s.filter.resampler,
+        association=s.association, motion_model=m.model,
+        wheelbase=m.wheelbase, sigma_v=m.sigma_v,
+        sigma_turn=math.radians(turn_deg), sensor_range=s.sensor.max_range,
+        sensor_fov=math.radians(s.sensor.fov_deg),
+        sigma_range=s.sensor.sigma_range,
+        sigma_bearing=math.radians(s.sensor.sigma_bearing_deg),
+        detect_sigma_range=s.detect.sigma_range,
+        detect_sigma_bearing=math.radians(s.detect.sigma_bearing_deg),
+        detect_sigma_heading=math.radians(s.detect.sigma_heading_deg),
+        gate_known=s.filter.gate_known, gate_new=s.filter.gate_new,
+        map_gate=s.consensus.map_gate)
 
 
 def _rngs(seed: int, robot: int) -> list[np.random.Generator]:
@@ -73,8 +106,7 @@ class World:
         self._obs_sigma = np.array([s.sigma_range, np.deg2rad(s.sigma_bearing_deg)])
         self._det_sigma = np.array([d.sigma_range, np.deg2rad(d.sigma_bearing_deg),
                                     np.deg2rad(d.sigma_heading_deg)])
-        self._live_pairs: set[frozenset[int]] = set()
-        self._live_isolated: set[int] = set()
+        self._drops = LinkDrops(self.robot_ids, scenario.drops, scenario.name)
         self._t = 0
         self._done = False
 
@@ -91,63 +123,19 @@ class World:
                          match_gate=s.evaluation.match_gate)
 
     def agent_config(self, robot: int) -> AgentConfig:
-        """The configuration of robot ``robot``'s agent; angles in radians.
+        """The configuration of robot ``robot``'s agent (see ``agent_config``).
 
         Raises ``ValueError`` for an unknown robot and ``ScenarioError`` when a noise
         the agents' filter divides by is zero."""
-        self._require(robot)
-        s = self.scenario
-        for where, value in (("[sensor] sigma_range", s.sensor.sigma_range),
-                             ("[sensor] sigma_bearing_deg", s.sensor.sigma_bearing_deg),
-                             ("[detect] sigma_range", s.detect.sigma_range),
-                             ("[detect] sigma_bearing_deg", s.detect.sigma_bearing_deg),
-                             ("[detect] sigma_heading_deg", s.detect.sigma_heading_deg)):
-            if value <= 0:
-                raise ScenarioError(f"{s.name}: {where}: the agents' filter needs a noise "
-                                    f"> 0, got {value:g}")
-        return AgentConfig(
-            run=self.run, sender=WORLD_ID, robot=robot, seed=s.seed,
-            method=s.consensus.method, iterations=s.consensus.iterations,
-            tolerance=s.consensus.tolerance, particles=s.filter.particles,
-            resample_ess=s.filter.resample_ess, resampler=s.filter.resampler,
-            association=s.association, motion_model=s.motion.model,
-            wheelbase=s.motion.wheelbase, sigma_v=s.motion.sigma_v,
-            sigma_turn=float(self._control_sigma[1]), sensor_range=s.sensor.max_range,
-            sensor_fov=float(np.deg2rad(s.sensor.fov_deg)),
-            sigma_range=s.sensor.sigma_range, sigma_bearing=float(self._obs_sigma[1]),
-            detect_sigma_range=s.detect.sigma_range,
-            detect_sigma_bearing=float(self._det_sigma[1]),
-            detect_sigma_heading=float(self._det_sigma[2]),
-            gate_known=s.filter.gate_known, gate_new=s.filter.gate_new,
-            map_gate=s.consensus.map_gate)
+        self._drops.require(robot)
+        return agent_config(self.scenario, self.run, robot)
 
     # --- link drops ----------------------------------------------------------------------
-
-    def _require(self, robot: int) -> None:
-        """Raise ``ValueError`` unless ``robot`` is one of the scenario's robots."""
-        if robot not in self.robot_ids:
-            known = ", ".join(map(str, self.robot_ids))
-            raise ValueError(f"no robot {robot} in scenario {self.scenario.name!r} "
-                             f"(robots: {known})")
 
     def set_drop(self, a: int, b: int | None, active: bool) -> None:
         """Cut (``active``) or restore a live link drop: the link a-b, or with ``b``
         None every link of a. Scheduled drops of the scenario apply regardless."""
-        self._require(a)
-        if b is None:
-            (self._live_isolated.add if active else self._live_isolated.discard)(a)
-            return
-        self._require(b)
-        if a == b:
-            raise ValueError(f"a link joins two robots, got {a} and {b}")
-        pair = frozenset((a, b))
-        (self._live_pairs.add if active else self._live_pairs.discard)(pair)
-
-    def _cuts(self, time: float) -> np.ndarray:
-        """Links cut at ``time``, shape (K, K) bool."""
-        scheduled = [d.link for d in self.scenario.drops if d.start <= time < d.end]
-        live = [tuple(p) for p in self._live_pairs] + [(a,) for a in self._live_isolated]
-        return cut_mask(self.robot_ids, scheduled + live)
+        self._drops.set(a, b, active)
 
     # --- stepping ------------------------------------------------------------------------
 
@@ -166,7 +154,7 @@ class World:
         final = t == s.steps - 1 or all(state.finished(route) for state, route
                                         in zip(self._states, self._routes, strict=True))
 
-        links = np.where(self._cuts(time), 0.0, link_strengths(poses, s.radio.range))
+        links = np.where(self._drops.cuts(time), 0.0, link_strengths(poses, s.radio.range))
         detects, det = robot_detections(poses, s.detect.max_range,
                                         np.deg2rad(s.detect.fov_deg))
         z = polar(poses, self._landmarks)
