@@ -8,17 +8,19 @@ has been written.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from cslam import __version__
 
 if TYPE_CHECKING:
     from rich.console import Console
+    from rich.progress import Progress
 
     from world.scenario import Scenario
 
@@ -38,8 +40,8 @@ def stdout_console() -> Console:
     return Console() if sys.stdout.isatty() else Console(width=120)
 
 
-def add_run_options(p: argparse.ArgumentParser) -> None:
-    """Options shared by the commands that run a scenario (`sim`, later `run`)."""
+def add_scenario_options(p: argparse.ArgumentParser) -> None:
+    """The scenario and its command-line overrides (`sim`, `run`, `world`)."""
     p.add_argument("--scenario", default="paper",
                    help="a scenario file, or the name of a shipped one (default: paper)")
     p.add_argument("--method", choices=["single", "no-consensus", "weight", "posterior"],
@@ -50,6 +52,12 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="random seed of the run")
     p.add_argument("--association", choices=["known", "unknown"],
                    help="landmark data association")
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by the commands that run a scenario and write results (`sim`,
+    `run`)."""
+    add_scenario_options(p)
     p.add_argument("--out", type=Path, help="results folder (default: "
                    "results/<scenario>-<method>-<seed>-<time>)")
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
@@ -133,11 +141,234 @@ def cmd_compare(args: argparse.Namespace) -> int:
         task = progress.add_task("compare", total=len(cells))
         results = run_grid(scenario, cells, args.out, args.jobs,
                            on_done=lambda c: progress.advance(task))
-    csv_path, md_path = write_table(table(results), args.out)
+    rows = table(results)
+    csv_path, md_path = write_table(rows, args.out)
+    from cslam.plots import write_compare_figures
+
+    write_compare_figures(rows, args.out)
     if not args.quiet:
         stdout_console().print(md_path.read_text())
         stdout_console().print(f"table in {md_path} and {csv_path}")
     return 0
+
+
+DEFAULT_DEADLINE_S = 10.0  # lock-step: generous, so that a run gives the one-process result
+REALTIME_DEADLINE_S = 0.1
+SCENARIO_OVERRIDES = ("method", "iterations", "particles", "steps", "seed", "association")
+
+
+def _run_id(text: str) -> str:
+    from protocol.keys import check_run
+
+    try:
+        return check_run(text)
+    except ValueError as err:
+        raise UserError(f"--run: {err}") from None
+
+
+def _deadline(args: argparse.Namespace) -> float:
+    """The consensus deadline asked for, or the default of the stepping mode."""
+    deadline = args.deadline
+    if deadline is None:
+        deadline = REALTIME_DEADLINE_S if getattr(args, "realtime", False) else DEFAULT_DEADLINE_S
+    if deadline <= 0:
+        raise UserError(f"--deadline must be > 0, got {deadline:g}")
+    return float(deadline)
+
+
+def _process_command(func: Callable[[argparse.Namespace], int]
+                     ) -> Callable[[argparse.Namespace], int]:
+    """A command of one process of a run: logging at ``--log-level``; Ctrl-C and SIGTERM
+    end it (code 130) once what was finished is written; a Zenoh setup that fails, or a
+    bad scenario, is one line and code 2."""
+
+    @functools.wraps(func)
+    def command(args: argparse.Namespace) -> int:
+        import logging
+
+        from protocol.bus import interrupt_on_signals
+        from protocol.session import SessionError
+        from world.scenario import ScenarioError
+
+        interrupt_on_signals()
+        logging.basicConfig(level=args.log_level.upper(), format="%(name)s: %(message)s")
+        try:
+            return func(args)
+        except (SessionError, ScenarioError) as err:
+            raise UserError(str(err)) from None
+        except KeyboardInterrupt:
+            logging.getLogger("cslam").info("interrupted")
+            return EXIT_INTERRUPTED
+
+    return command
+
+
+def _session(args: argparse.Namespace) -> Any:
+    """The Zenoh configuration of the options."""
+    from protocol.session import config_from_args
+
+    return config_from_args(args)
+
+
+def _progress_bar(quiet: bool) -> Progress:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    return Progress("[progress.description]{task.description}", BarColumn(),
+                    MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=Console(stderr=True, quiet=quiet), transient=True, disable=quiet)
+
+
+def _print_summary(summary: dict[str, Any], out: Path) -> None:
+    from cslam.summary import summary_table
+
+    console = stdout_console()
+    console.print(summary_table(summary))
+    console.print(f"results in {out}  ({summary['totals'].get('wall_s', 0):.1f} s)")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import uuid
+
+    from cslam.launcher import plan, read_summary, run_children
+    from protocol.bus import interrupt_on_signals
+
+    interrupt_on_signals()
+    scenario = resolve_scenario(args)
+    out = results_dir(args.out, scenario.name, scenario.consensus.method, scenario.seed)
+    run = _run_id(args.run or uuid.uuid4().hex[:8])
+    if args.rate <= 0:
+        raise UserError(f"--rate must be > 0, got {args.rate:g}")
+    world_options = [f"--scenario={args.scenario}"] + [
+        f"--{name}={getattr(args, name)}" for name in SCENARIO_OVERRIDES
+        if getattr(args, name) is not None]
+    if args.realtime:
+        world_options += ["--realtime", f"--rate={args.rate:g}"]
+    children = plan([r.id for r in scenario.robots], world_options, run, out.absolute(),
+                    _deadline(args), args.zenoh_config, progress=not args.quiet)
+    failures, fatal = run_children(children)
+    for line in failures:
+        print(f"cslam: warning: {line}", file=sys.stderr)
+    summary = read_summary(out)
+    if summary is None:
+        raise UserError(f"the run wrote no results ({'; '.join(failures) or 'no reason'})")
+    if not args.quiet:
+        _print_summary(summary, out)
+    return 1 if fatal else 0
+
+
+@_process_command
+def cmd_world(args: argparse.Namespace) -> int:
+    from world.process import Stepping, serve
+    from world.simulation import World
+
+    scenario = resolve_scenario(args)
+    if args.rate <= 0:
+        raise UserError(f"--rate must be > 0, got {args.rate:g}")
+    stepping = Stepping(realtime=args.realtime, rate=args.rate, deadline_s=_deadline(args),
+                        join_timeout_s=args.join_timeout, expect_recorder=args.expect_recorder)
+    serve(World(scenario, _run_id(args.run)), stepping, _session(args))
+    return 0
+
+
+@_process_command
+def cmd_agent(args: argparse.Namespace) -> int:
+    from agents.process import serve
+
+    serve(args.id, _run_id(args.run), _session(args), _deadline(args), args.join_timeout)
+    return 0
+
+
+@_process_command
+def cmd_record(args: argparse.Namespace) -> int:
+    from cslam.record import record
+
+    out = None if args.out is None else results_dir(args.out, "", "", 0)
+    with _progress_bar(quiet=not args.progress) as progress:
+        task = progress.add_task(f"run {args.run}", total=None)
+        out, summary = record(
+            _run_id(args.run), _session(args), out,
+            lambda info: results_dir(None, info.scenario, info.method, info.seed),
+            args.join_timeout,
+            on_progress=lambda done, total: progress.update(task, completed=done,
+                                                             total=total))
+    if summary is None or out is None:
+        raise UserError(f"run {args.run}: the world never said what to record")
+    if not args.quiet:
+        _print_summary(summary, out)
+    return 0
+
+
+def _add_process_options(p: argparse.ArgumentParser) -> None:
+    """Options of a process of a run started by hand: its run, logging and Zenoh."""
+    from protocol.session import add_config_arguments
+
+    p.add_argument("--run", default="default",
+                   help="run id, the same in every process of a run (default: default)")
+    p.add_argument("--log-level", default="info",
+                   choices=["debug", "info", "warning", "error"])
+    p.add_argument("--join-timeout", metavar="S", type=float, default=60.0,
+                   help="how long to wait for the others of the run (default: 60)")
+    add_config_arguments(p)
+
+
+def _add_stepping_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--realtime", action="store_true",
+                   help="keep the simulated clock; slow agents fall behind "
+                        "(default: lock-step, reproducible)")
+    p.add_argument("--rate", type=float, default=1.0,
+                   help="with --realtime: simulated seconds per wall second (default: 1)")
+    _add_deadline_option(p, f"with --realtime {REALTIME_DEADLINE_S:g} s")
+
+
+def _add_deadline_option(p: argparse.ArgumentParser, otherwise: str) -> None:
+    p.add_argument("--deadline", metavar="S", type=float,
+                   help="longest wait for neighbours in one consensus iteration (default: "
+                        f"{DEFAULT_DEADLINE_S:g} s; {otherwise})")
+
+
+def add_runtime_commands(sub: argparse._SubParsersAction) -> None:
+    """The subcommands of the multi-process runtime: run, world, agent, record."""
+    run = sub.add_parser("run", help="run the world, agents and recorder as processes",
+                         description="Run a scenario with the world, one agent per robot "
+                         "and the recorder as separate processes talking over Zenoh on "
+                         "127.0.0.1, and write a results folder.")
+    add_run_options(run)
+    _add_stepping_options(run)
+    run.add_argument("--run", help="run id (default: a fresh one)")
+    run.add_argument("--zenoh-config", metavar="FILE", type=Path,
+                     help="a Zenoh JSON5 configuration file for every process")
+    run.set_defaults(func=cmd_run)
+
+    world = sub.add_parser("world", help="the world process: scenario, clock, sensors",
+                           description="Run the world of a scenario: publish each robot's "
+                           "data per timestep, the ground truth for the recorder, and wait "
+                           "for the agents (lock-step) or keep the clock (--realtime).")
+    add_scenario_options(world)
+    _add_stepping_options(world)
+    world.add_argument("--expect-recorder", action="store_true",
+                       help="also wait for a recorder before starting")
+    _add_process_options(world)
+    world.set_defaults(func=cmd_world)
+
+    agent = sub.add_parser("agent", help="one robot's agent process",
+                           description="Run robot K's filter and consensus; it gets its "
+                           "configuration and data from the world of the run.")
+    agent.add_argument("--id", type=int, required=True, metavar="K", help="the robot id")
+    _add_deadline_option(agent, "give a short one when the world runs in real time")
+    _add_process_options(agent)
+    agent.set_defaults(func=cmd_agent)
+
+    record = sub.add_parser("record", help="the recorder process: write a results folder",
+                            description="Record a run's reports and ground truth into a "
+                            "results folder, until the world leaves.")
+    record.add_argument("--out", type=Path, help="results folder (default: "
+                        "results/<scenario>-<method>-<seed>-<time>)")
+    record.add_argument("--quiet", action="store_true", help="no summary table")
+    record.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                        help="show a progress bar (default: on)")
+    _add_process_options(record)
+    record.set_defaults(func=cmd_record)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -167,6 +398,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="folder for the runs and the table (finished runs are reused)")
     cmp.add_argument("--quiet", action="store_true")
     cmp.set_defaults(func=cmd_compare)
+    from cslam.report import add_report_parser
+
+    add_report_parser(sub)
+    add_runtime_commands(sub)
     return parser
 
 

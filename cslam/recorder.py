@@ -10,7 +10,8 @@ every agent's ``Report``) and writes::
     maps/robot<k>.csv                  final best-particle map, world frame (on close)
     maps/landmarks.csv                 true landmarks
     events.jsonl                       joins, leaves, rejected messages, caller's events
-    summary.json                       per-robot and total results (on close)
+    summary.json                       per-robot and total results (on close); with
+                                       ``traffic`` per process if ``on_stats`` was fed
 
 Reports and ground truth may arrive in any order: a metrics row (and its two TUM lines)
 is written, and flushed, as soon as the world info, the truth of timestep t and the
@@ -32,6 +33,7 @@ from typing import Any, NamedTuple, Self, TextIO
 import numpy as np
 
 from cslam.metrics import (
+    aligned_map_error,
     ate_rmse,
     covs_to_world,
     map_metrics,
@@ -39,7 +41,8 @@ from cslam.metrics import (
     position_error,
     se2_to_world,
 )
-from protocol.messages import GroundTruth, Report, WorldInfo
+from protocol.accounting import traffic_table
+from protocol.messages import GroundTruth, ProcessStats, Report, WorldInfo
 
 
 class _Row(NamedTuple):
@@ -149,6 +152,7 @@ class Recorder:
         self._links: set[tuple[int, int]] = set()  # radio links at the latest truth
         self._clock: tuple[int, float] | None = None  # latest truth (timestep, time)
         self._summary: dict[str, Any] | None = None
+        self._traffic: dict[str, dict[str, dict[str, dict[str, int]]]] = {}
         self.unknown_reports = 0
         self.duplicates = 0
 
@@ -202,12 +206,17 @@ class Recorder:
             self.duplicates += 1
             self._write_event("duplicate", rep.time, rep.t, robot=rep.sender)
             return
-        for text in rep.rejections:
-            peer, sep, reason = text.partition(": ")
-            fields: dict[str, Any] = ({"peer": int(peer) if peer.strip().isdigit() else peer,
-                                       "reason": reason} if sep else {"reason": text})
-            self._write_event("rejected", rep.time, rep.t, robot=rep.sender, **fields)
+        self._rejected(rep.rejections, rep.time, rep.t, robot=rep.sender)
         self._accept(rep)
+
+    def on_stats(self, stats: ProcessStats) -> None:
+        """Take a process's traffic (for summary.json) and log the messages it rejected."""
+        if self._summary is not None:
+            return
+        name = str(stats.sender) if stats.role == "agent" else stats.role
+        self._traffic[name] = traffic_table(stats)
+        time, timestep = self._clock if self._clock is not None else (None, None)
+        self._rejected(stats.rejections, time, timestep, robot=stats.sender, role=stats.role)
 
     def event(self, kind: str, *, time: float | None = None, timestep: int | None = None,
               **fields: Any) -> None:
@@ -256,6 +265,15 @@ class Recorder:
         record = {"time": time, "timestep": timestep, "kind": kind, **fields}
         self._events.write(json.dumps(record, default=_plain) + "\n")
         self._events.flush()
+
+    def _rejected(self, texts: tuple[str, ...], time: float | None, timestep: int | None,
+                  **who: Any) -> None:
+        """A ``rejected`` event per ``"sender: reason"`` text."""
+        for text in texts:
+            peer, sep, reason = text.partition(": ")
+            fields: dict[str, Any] = ({"peer": int(peer) if peer.strip().isdigit() else peer,
+                                       "reason": reason} if sep else {"reason": text})
+            self._write_event("rejected", time, timestep, **who, **fields)
 
     def _unknown(self, rep: Report, reason: str) -> None:
         self.unknown_reports += 1
@@ -339,6 +357,14 @@ class Recorder:
             self._write_event("leave", gt.time, gt.t, robots=list(pair))
         self._links = set(now)
 
+    def _aligned_error(self, k: int) -> float | None:
+        """Map error of robot k's final map after the best rigid alignment."""
+        if k not in self._final or self._info is None:
+            return None
+        _, start, rep = self._final[k]
+        return _finite(aligned_map_error(points_to_world(start, rep.map_means),
+                                         self._info.landmarks, self._info.match_gate))
+
     def _build_summary(self, wall_s: float | None) -> dict[str, Any]:
         info = self._info  # rows exist only once the world info is in
         n_landmarks = len(info.landmarks) if info is not None else 0
@@ -353,6 +379,7 @@ class Recorder:
             robots[str(k)] = {
                 "map_error_m": _finite(last.map_error) if last else None,
                 "map_rmse_m": _finite(last.map_rmse) if last else None,
+                "map_error_aligned_m": self._aligned_error(k),
                 "ate_rmse_m": _finite(ate_rmse(np.array([r.pose_error for r in rows]))),
                 "coverage": last.coverage if last else None,
                 "full_coverage_step": min(full) if full else None,
@@ -368,6 +395,7 @@ class Recorder:
         totals: dict[str, Any] = {
             "map_error_m": _mean_finite([r["map_error_m"] for r in per]),
             "map_rmse_m": _mean_finite([r["map_rmse_m"] for r in per]),
+            "map_error_aligned_m": _mean_finite([r["map_error_aligned_m"] for r in per]),
             "ate_rmse_m": _mean_finite([r["ate_rmse_m"] for r in per]),
             "coverage": _mean_finite([r["coverage"] for r in per]),
             "bytes_sent": sum(r["bytes_sent"] for r in per),
@@ -380,7 +408,7 @@ class Recorder:
         }
         if wall_s is not None:
             totals["wall_s"] = float(wall_s)
-        return {
+        summary = {
             "method": info.method if info else None,
             "iterations": info.iterations if info else None,
             "seed": info.seed if info else None,
@@ -388,3 +416,6 @@ class Recorder:
             "robots": robots,
             "totals": totals,
         }
+        if self._traffic:
+            summary["traffic"] = self._traffic
+        return summary

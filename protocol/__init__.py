@@ -1,6 +1,6 @@
 """Wire format of consensus-slam: messages, codec, keys and byte accounting."""
 
-from protocol.codec import MAX_PAYLOAD_BYTES, decode, encode
+from protocol.codec import MAX_PAYLOAD_BYTES, Header, decode, encode, peek
 from protocol.errors import ProtocolError
 from protocol.messages import (
     WORLD_ID,
@@ -9,6 +9,7 @@ from protocol.messages import (
     ConsensusMsg,
     GroundTruth,
     Message,
+    ProcessStats,
     Report,
     SensorData,
     WorldInfo,
@@ -21,11 +22,14 @@ __all__ = [
     "ConsensusDone",
     "ConsensusMsg",
     "GroundTruth",
+    "Header",
     "Message",
+    "ProcessStats",
     "ProtocolError",
     "Report",
     "SensorData",
     "WorldInfo",
     "decode",
     "encode",
+    "peek",
 ]

@@ -1,6 +1,9 @@
 """msgpack codec: a message is a map with the schema version, its kind and its fields;
 numpy arrays travel as ``[dtype, shape, raw bytes]``.
 
+``peek`` reads only a message's kind, sender, timestep and iteration, for routing; the
+message must still go through ``decode`` before anything uses it.
+
 ``decode`` raises only ``ProtocolError``, whatever the bytes: too large (refused before
 any parsing), truncated, wrong version, unknown kind, missing or extra fields, wrong
 types, shapes or dtypes, non-finite numbers.
@@ -8,7 +11,7 @@ types, shapes or dtypes, non-finite numbers.
 
 from __future__ import annotations
 
-from dataclasses import MISSING, fields
+from dataclasses import MISSING, dataclass, fields
 from typing import Any
 
 import msgpack
@@ -109,3 +112,41 @@ def decode(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD
         raise
     except Exception as err:  # validation of odd values must never escape as a crash
         raise ProtocolError(f"invalid {kind}: {type(err).__name__}") from None
+
+
+@dataclass(frozen=True, slots=True)
+class Header:
+    """What ``peek`` reads of a message: ``t`` is -1 and ``iteration`` 0 where the kind
+    has no such field."""
+
+    kind: str
+    sender: int
+    t: int
+    iteration: int
+
+
+_HEADER_FIELDS = ("kind", "sender", "t", "iteration")
+
+
+def peek(payload: bytes | bytearray | memoryview) -> Header:
+    """Read the header fields of a message without unpacking its arrays or validating
+    it; raise ``ProtocolError`` when they cannot be read."""
+    found: dict[str, Any] = {}
+    try:
+        unpacker = msgpack.Unpacker(raw=False, max_buffer_size=max(len(payload), 1))
+        unpacker.feed(payload)
+        for _ in range(unpacker.read_map_header()):
+            key = unpacker.unpack()
+            if key in _HEADER_FIELDS:
+                found[key] = unpacker.unpack()
+                if len(found) == len(_HEADER_FIELDS):
+                    break
+            else:
+                unpacker.skip()
+    except Exception as err:  # msgpack raises many types for bad bytes
+        raise ProtocolError(f"not a msgpack message: {type(err).__name__}") from None
+    kind, sender = found.get("kind"), found.get("sender")
+    t, iteration = found.get("t", -1), found.get("iteration", 0)
+    if not (isinstance(kind, str) and all(type(v) is int for v in (sender, t, iteration))):
+        raise ProtocolError("no readable kind, sender, t and iteration")
+    return Header(kind, sender, t, iteration)

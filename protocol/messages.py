@@ -22,6 +22,7 @@ ASSOCIATIONS = ("known", "unknown")
 MOTION_MODELS = ("bicycle", "unicycle")
 RESAMPLERS = ("systematic", "stratified")
 MODES = ("single", "multi")
+ROLES = ("world", "agent", "recorder")
 
 F64 = ("<f8",)
 FLOAT = ("<f8", "<f4")
@@ -260,10 +261,41 @@ class WorldInfo:
         _unique_ids("robot_ids", self.robot_ids)
 
 
+@dataclass(frozen=True, slots=True, eq=False)
+class ProcessStats:
+    """What one process of a run put on and took off the wire, sent when it leaves.
+
+    Row r counts the payloads of kind ``kinds[r]`` exchanged with ``peers[r]`` (a robot
+    id, 0 for the world, -1 for any subscriber of a key, such as reports and truth):
+    ``counts[r]`` = bytes and messages sent, sent again (as query replies), received
+    (and used or rejected), dropped (received but not for this process: a second copy,
+    or a message of a robot that was not a neighbour at its timestep), in
+    ``protocol.accounting.COLUMNS`` order. ``rejections`` are the messages the process
+    refused, ``"sender: reason"``.
+    """
+
+    KIND: ClassVar[str] = "stats"
+    run: str = scalar(str)
+    role: str = scalar(str, choices=ROLES)
+    sender: int = scalar(int, low=0, high=1 << 20)
+    peers: np.ndarray = array(*I32, shape=("R",))
+    counts: np.ndarray = array(*I64, shape=("R", 8))
+    kinds: tuple[str, ...] = strings()
+    rejections: tuple[str, ...] = strings()
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if len(self.kinds) != len(self.peers):
+            raise ProtocolError(f"field 'kinds': {len(self.kinds)} kinds for "
+                                f"{len(self.peers)} rows")
+        if (self.counts < 0).any() or (self.peers < -1).any():
+            raise ProtocolError("field 'counts': counts and peers must not be negative")
+
+
 MESSAGE_TYPES: dict[str, type] = {
     cls.KIND: cls
     for cls in (AgentConfig, SensorData, ConsensusMsg, ConsensusDone, Report, GroundTruth,
-                WorldInfo)
+                WorldInfo, ProcessStats)
 }
 Message = (AgentConfig | SensorData | ConsensusMsg | ConsensusDone | Report | GroundTruth
-           | WorldInfo)
+           | WorldInfo | ProcessStats)

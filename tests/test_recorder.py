@@ -255,10 +255,15 @@ def test_summary(recorded: tuple[Path, dict]) -> None:
     assert list(summary) == ["method", "iterations", "seed", "steps", "robots", "totals"]
     assert (summary["method"], summary["iterations"], summary["seed"], summary["steps"]) == (
         "posterior", 5, 7, 3)
-    r1, r2 = summary["robots"]["1"], summary["robots"]["2"]
-    assert list(r1) == ["map_error_m", "map_rmse_m", "ate_rmse_m", "coverage",
-                        "full_coverage_step", "compute_ms_median", "wait_ms_median",
-                        "bytes_sent", "bytes_recv", "spurious", "bytes_per_step"]
+    r1, r2 = dict(summary["robots"]["1"]), dict(summary["robots"]["2"])
+    assert list(r1) == ["map_error_m", "map_rmse_m", "map_error_aligned_m", "ate_rmse_m",
+                        "coverage", "full_coverage_step", "compute_ms_median",
+                        "wait_ms_median", "bytes_sent", "bytes_recv", "spurious",
+                        "bytes_per_step"]
+    # Three matches: the aligned mean error is at most the (unaligned) RMSE, since a
+    # least-squares alignment can only lower the RMSE; one match: none.
+    assert 0.0 <= r1.pop("map_error_aligned_m") <= r1["map_rmse_m"]
+    assert r2.pop("map_error_aligned_m") is None
     assert r1 == pytest.approx({
         "map_error_m": 0.1, "map_rmse_m": math.sqrt(0.03), "ate_rmse_m": math.sqrt(34 / 3),
         "coverage": 3, "full_coverage_step": 2, "compute_ms_median": 2.0,
@@ -269,7 +274,9 @@ def test_summary(recorded: tuple[Path, dict]) -> None:
         "full_coverage_step": None, "compute_ms_median": 5.0, "wait_ms_median": 0.0,
         "bytes_sent": 200, "bytes_recv": 1500, "spurious": 0, "bytes_per_step": 850.0},
         abs=1e-9)
-    t = summary["totals"]
+    t = dict(summary["totals"])
+    assert t.pop("map_error_aligned_m") == pytest.approx(summary["robots"]["1"][
+        "map_error_aligned_m"])
     assert t == pytest.approx({
         "map_error_m": 0.05, "map_rmse_m": math.sqrt(0.03) / 2,
         "ate_rmse_m": (math.sqrt(34 / 3) + math.sqrt(8)) / 2, "coverage": 2.0,

@@ -1,0 +1,185 @@
+"""`cslam run`: the world, the recorder and one agent per robot as separate processes.
+
+Each child is a fresh interpreter started with ``subprocess`` (never a fork of this
+process), in its own process group, and asked by the kernel to end if this process
+dies. They meet over Zenoh on 127.0.0.1 only: the world listens on a free port picked
+at start, the others connect to it and listen on ports of their own that gossip
+scouting makes known (multicast scouting is off). The world waits for every agent and
+the recorder, steps to the end and leaves; then the agents and the recorder leave.
+
+Stopping: when the recorder or the world fails, or on Ctrl-C or SIGTERM, every child
+gets SIGINT (the recorder then writes the summary), and what is still there after
+``STOP_GRACE_S`` is killed. An agent that dies does not stop the run: the world and
+the other agents go on without it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger("cslam.run")
+
+STOP_GRACE_S = 10.0  # how long children may take to leave once the world is done
+HOST = "127.0.0.1"
+_PR_SET_PDEATHSIG = 1
+
+
+def free_port(host: str = HOST) -> int:
+    """A TCP port that is free on ``host`` now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def _end_with_parent() -> None:
+    """In the child, before exec: get SIGTERM when the parent dies (Linux)."""
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+@dataclass
+class Child:
+    """One started process."""
+
+    name: str
+    proc: subprocess.Popen[bytes]
+
+    def signal(self, sig: int) -> None:
+        """Send ``sig`` to the child's whole process group, if it is still there."""
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, sig)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What to start: the argument lists of each child's ``cslam`` subcommand."""
+
+    world: list[str]
+    recorder: list[str]
+    agents: dict[int, list[str]]
+
+
+def plan(robot_ids: Sequence[int], world_options: list[str], run: str, out: Path,
+         deadline_s: float, zenoh_config: Path | None, progress: bool) -> Plan:
+    """The children of a run on 127.0.0.1; ``world_options`` select the scenario and
+    the stepping."""
+    endpoint = f"tcp/{HOST}:{free_port()}"
+    common = ["--run", run, "--log-level", "warning", "--connect-timeout", "30",
+              "--join-timeout", "60"]
+    if zenoh_config is not None:
+        common.append(f"--zenoh-config={zenoh_config}")
+    joiner = [*common, f"--connect={endpoint}", f"--listen=tcp/{HOST}:0"]
+    return Plan(
+        world=["world", *world_options, *common, f"--listen={endpoint}",
+               "--expect-recorder", f"--deadline={deadline_s:g}"],
+        recorder=["record", *joiner, f"--out={out}", "--quiet",
+                  "--progress" if progress else "--no-progress"],
+        agents={k: ["agent", f"--id={k}", *joiner, f"--deadline={deadline_s:g}"]
+                for k in robot_ids})
+
+
+class Launch:
+    """The children of one run; a context manager that leaves none behind."""
+
+    def __init__(self) -> None:
+        self.children: list[Child] = []
+
+    def __enter__(self) -> Launch:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self, name: str, argv: list[str]) -> Child:
+        """Start ``cslam <argv>`` as a child named ``name``."""
+        proc = subprocess.Popen([sys.executable, "-m", "cslam", *argv],
+                                stdin=subprocess.DEVNULL, start_new_session=True,
+                                preexec_fn=_end_with_parent)
+        child = Child(name, proc)
+        self.children.append(child)
+        return child
+
+    def stop(self, patience_s: float = 0.0, grace_s: float = STOP_GRACE_S) -> None:
+        """Give the children ``patience_s`` to end by themselves, then ask those still
+        running to stop (SIGINT), and kill what is left after ``grace_s``. Ctrl-C and
+        SIGTERM wait until this is done."""
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            self._wait(patience_s)
+            for c in self._running():
+                c.signal(signal.SIGINT)
+            self._wait(grace_s)
+            for c in self._running():
+                log.warning("%s did not stop; killed", c.name)
+                c.signal(signal.SIGKILL)
+                c.proc.wait()
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)
+
+    def _running(self) -> list[Child]:
+        return [c for c in self.children if c.proc.poll() is None]
+
+    def _wait(self, timeout_s: float) -> None:
+        until = time.monotonic() + timeout_s
+        for c in self._running():
+            try:
+                c.proc.wait(timeout=max(until - time.monotonic(), 0.0))
+            except subprocess.TimeoutExpired:
+                return
+
+
+def _describe(code: int) -> str:
+    return f"signal {-code}" if code < 0 else f"code {code}"
+
+
+def run_children(children: Plan) -> tuple[list[str], bool]:
+    """Start the children and wait until the run is over; return the failures (one
+    line each) and whether one was fatal (the world's or the recorder's). On Ctrl-C or
+    SIGTERM, stops them and raises ``KeyboardInterrupt``."""
+    failures: list[str] = []
+    fatal = False
+    with Launch() as launch:
+        world = launch.start("the world", children.world)
+        recorder = launch.start("the recorder", children.recorder)
+        watched = [world] + [launch.start(f"agent {k}", argv)
+                             for k, argv in children.agents.items()]
+        world_done: float | None = None
+        while recorder.proc.poll() is None:
+            for c in [c for c in watched if c.proc.poll() is not None]:
+                watched.remove(c)
+                if c.proc.returncode != 0:
+                    failures.append(f"{c.name} exited with {_describe(c.proc.returncode)}")
+                    fatal = fatal or c is world
+            if world.proc.poll() is not None:
+                world_done = world_done or time.monotonic()
+                if time.monotonic() > world_done + STOP_GRACE_S:
+                    failures.append("the recorder did not finish after the world left")
+                    fatal = True
+                    break
+            time.sleep(0.05)
+        else:
+            if recorder.proc.returncode != 0:
+                failures.append(f"the recorder exited with "
+                                f"{_describe(recorder.proc.returncode)}")
+                fatal = True
+        launch.stop(patience_s=STOP_GRACE_S)
+    return failures, fatal
+
+
+def read_summary(out: Path) -> dict[str, Any] | None:
+    """The summary.json of a results folder, or None if there is none."""
+    path = out / "summary.json"
+    return json.loads(path.read_text()) if path.exists() else None

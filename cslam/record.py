@@ -1,0 +1,198 @@
+"""`cslam record`: the recorder as a process, the thin shell around ``Recorder``.
+
+It subscribes to the ground truth, every agent's reports and every process's traffic,
+fetches the run's ``WorldInfo`` when the world appears, and writes the results folder.
+Processes joining and leaving go to events.jsonl (``process_join``/``process_leave``).
+Ctrl-C and SIGTERM stop it between two messages, never in the middle of a row.
+It stops when the world's token vanishes (the world leaves after the final
+timestep's reports, or died), once the world and every agent that was still there
+have sent their traffic (at most ``STATS_GRACE_S`` later: a token may vanish before
+the last message of its process arrives); then it writes the summary.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from cslam.recorder import Recorder
+from protocol import GroundTruth, ProcessStats, ProtocolError, Report, WorldInfo, decode
+from protocol.accounting import ANY, Ledger
+from protocol.bus import Bus, Incoming, Presence, decode_incoming, signals_as_flag
+from protocol.keys import (
+    AGENT,
+    INFO,
+    RECORDER,
+    REPORT,
+    STATS,
+    TRUTH,
+    WORLD,
+    agent_key,
+    world_key,
+)
+from protocol.session import SessionError
+
+log = logging.getLogger("cslam.record")
+
+STATS_GRACE_S = 3.0
+
+
+class RecordProcess:
+    """Records the run of ``bus`` into ``out`` (or, if None, the folder ``name_out``
+    gives for the run's WorldInfo); ``run()`` returns the summary."""
+
+    def __init__(self, bus: Bus, out: Path | None, name_out: Callable[[WorldInfo], Path],
+                 join_timeout_s: float = 60.0,
+                 on_progress: Callable[[int, int], None] | None = None) -> None:
+        self.bus, self.run_id = bus, bus.run
+        self._out, self._name_out = out, name_out
+        self._join_timeout_s = join_timeout_s
+        self._on_progress = on_progress
+        self.ledger = Ledger()
+        self.recorder: Recorder | None = None
+        self.out_dir: Path | None = None
+        self._early: list[Callable[[Recorder], None]] = []  # calls until the world info
+        self._agents: set[int] = set()  # alive now
+        self._stats_in: set[tuple[str, int]] = set()  # (role, sender) whose stats came
+        self._awaited: set[tuple[str, int]] = set()  # stats expected once the world left
+        self._world_seen = False
+        self._world_gone_at: float | None = None
+        self._started: float | None = None
+        self._steps = 0
+        self._newest = -1
+
+    def run(self) -> dict[str, Any] | None:
+        """Record until the world has left; return the summary (None if nothing could
+        be recorded: no world info and no ``out``)."""
+        run = self.run_id
+        for key, channel in ((world_key(run, TRUTH), TRUTH),
+                             (agent_key(run, "*", REPORT), REPORT),
+                             (world_key(run, STATS), STATS), (agent_key(run, "*", STATS), STATS)):
+            self.bus.subscribe(key, channel)
+        self.bus.watch(WORLD)
+        self.bus.watch(AGENT)
+        self.bus.announce(RECORDER, 0)
+        join_by = time.monotonic() + self._join_timeout_s
+        with signals_as_flag() as stopped:
+            try:
+                while not self._finished() and not stopped():
+                    if not self._world_seen and time.monotonic() >= join_by:
+                        raise SessionError(f"no world of run {run!r} within "
+                                           f"{self._join_timeout_s:g} s")
+                    ev = self.bus.next(0.2)
+                    if isinstance(ev, Presence):
+                        self._on_presence(ev)
+                    elif isinstance(ev, Incoming):
+                        self._on_incoming(ev)
+            finally:
+                summary = self._close()
+            if stopped():
+                raise KeyboardInterrupt  # after the summary is written
+        return summary
+
+    def _finished(self) -> bool:
+        if self._world_gone_at is None:
+            return False
+        return (self._awaited <= self._stats_in
+                or time.monotonic() > self._world_gone_at + STATS_GRACE_S)
+
+    def _close(self) -> dict[str, Any] | None:
+        if self.recorder is None and self._out is not None:
+            self._make_recorder(self._out)  # no world info: an empty results folder
+        if self.recorder is None:
+            return None
+        self.recorder.on_stats(self.ledger.stats(self.run_id, RECORDER, 0))
+        wall = None if self._started is None else time.monotonic() - self._started
+        return self.recorder.close(wall_s=wall)
+
+    # --- events -------------------------------------------------------------------------
+
+    def _later(self, call: Callable[[Recorder], None]) -> None:
+        """Apply ``call`` to the recorder, at once or when the world info is in."""
+        if self.recorder is None:
+            self._early.append(call)
+        else:
+            call(self.recorder)
+
+    def _on_presence(self, ev: Presence) -> None:
+        kind = "process_join" if ev.alive else "process_leave"
+        self._later(lambda r: r.event(kind, role=ev.role, id=ev.ident))
+        if ev.role == WORLD:
+            if ev.alive and not self._world_seen:
+                self._world_seen = True
+                self._fetch_info()
+            elif not ev.alive:
+                # the world and every agent still here send their stats as they leave
+                self._world_gone_at = time.monotonic()
+                self._awaited = {(WORLD, 0)} | {(AGENT, k) for k in self._agents}
+        elif ev.alive:
+            self._agents.add(ev.ident)
+        else:
+            self._agents.discard(ev.ident)
+
+    def _fetch_info(self) -> None:
+        try:
+            payload = self.bus.fetch(world_key(self.run_id, INFO), self._join_timeout_s)
+            self.ledger.received(0, "world", len(payload))
+            info = decode(payload, expect=WorldInfo)
+            if info.run != self.run_id:
+                raise ProtocolError(f"world info of run {info.run!r}")
+        except (SessionError, ProtocolError) as err:
+            raise SessionError(f"no world info for run {self.run_id!r}: {err}") from None
+        self._steps = info.steps
+        self._make_recorder(self._out or self._name_out(info)).on_world(info)
+
+    def _make_recorder(self, out: Path) -> Recorder:
+        self.out_dir = out
+        self.recorder = recorder = Recorder(out)
+        for call in self._early:
+            call(recorder)
+        self._early.clear()
+        return recorder
+
+    def _on_incoming(self, ev: Incoming) -> None:
+        sender, channel = ev.key.robot, ev.channel
+        expect = {TRUTH: GroundTruth, REPORT: Report, STATS: ProcessStats}[channel]
+        self.ledger.received(ANY if channel == TRUTH else sender, channel, len(ev.payload))
+        try:
+            msg = decode_incoming(ev, expect, self.run_id)
+            if isinstance(msg, ProcessStats) and msg.role != ev.key.area:
+                raise ProtocolError(f"stats of a {msg.role} on a key of the {ev.key.area}")
+        except ProtocolError as err:
+            reason = f"{channel}: {err}"
+            log.warning("rejected a message from %s: %s", sender, reason)
+            self._later(lambda r: r.event("rejected", role=RECORDER, peer=sender,
+                                          reason=reason))
+            return
+        if isinstance(msg, GroundTruth) and self._started is None:
+            self._started = time.monotonic()
+        if isinstance(msg, ProcessStats):
+            self._stats_in.add((msg.role, msg.sender))
+            self._later(lambda r: r.on_stats(msg))
+        elif isinstance(msg, GroundTruth):
+            self._later(lambda r: r.on_truth(msg))
+        else:
+            self._later(lambda r: r.on_report(msg))
+            self._progress(msg.t)
+
+    def _progress(self, t: int) -> None:
+        if self._on_progress is not None and t > self._newest:
+            self._newest = t
+            self._on_progress(t + 1, self._steps)
+
+
+def record(run: str, config: zenoh.Config, out: Path | None,
+           name_out: Callable[[WorldInfo], Path], join_timeout_s: float,
+           on_progress: Callable[[int, int], None] | None = None
+           ) -> tuple[Path | None, dict[str, Any] | None]:
+    """Record run ``run``; return the results folder and the summary (None, None if
+    the world never told what to record and no ``out`` was given)."""
+    with Bus.open(config, run) as bus:
+        process = RecordProcess(bus, out, name_out, join_timeout_s, on_progress)
+        summary = process.run()
+    return process.out_dir, summary

@@ -1,0 +1,232 @@
+"""One process's Zenoh session, turned into a single stream of events.
+
+Zenoh calls back on its own threads; every callback here only puts an event on one FIFO
+queue, which the process's single worker thread takes with ``Bus.next``. So the pure
+code behind a process (agent, world, recorder) runs in one thread and sees events one at
+a time, in arrival order. The callbacks run directly on Zenoh's receiving thread
+(``indirect=False``), so that what one peer published, on any of its keys, is queued
+in the order it was sent (Python callback threads would reorder messages of different
+subscriptions). Every publication is reliable and blocks under congestion rather than
+drop (lock-step runs must lose nothing).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import queue
+import signal
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from types import FrameType, TracebackType
+from typing import Any, Self
+
+import zenoh
+
+from protocol.codec import decode
+from protocol.errors import ProtocolError
+from protocol.keys import Key, alive_key, parse_key
+from protocol.session import SessionError, open_session, zenoh_reason
+
+log = logging.getLogger("cslam")
+
+
+@dataclass(frozen=True, slots=True)
+class Incoming:
+    """A payload that came on a subscription or as a query reply, tagged ``channel``."""
+
+    channel: str
+    key: Key
+    payload: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class Presence:
+    """A process of the run appeared (``alive``) or went away."""
+
+    role: str
+    ident: int
+    alive: bool
+
+
+BusEvent = Incoming | Presence
+
+
+def interrupt_on_signals() -> None:
+    """Make SIGINT and SIGTERM end the process with ``KeyboardInterrupt``, so that
+    ``finally`` blocks write what was finished and close the session; also when SIGINT
+    was ignored on start (as in a child of a non-interactive shell's ``&``)."""
+
+    def _raise(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, _raise)
+    signal.signal(signal.SIGTERM, _raise)
+
+
+def _key_of(sample: zenoh.Sample) -> Key | None:
+    """The parsed key of a sample, or None (logged) if it is not one of ours."""
+    try:
+        return parse_key(str(sample.key_expr))
+    except ValueError as err:
+        log.warning("ignored a sample: %s", err)
+        return None
+
+
+def _direct(call: Callable[[Any], None]) -> zenoh.handlers.Callback:
+    """``call`` as a callback run on Zenoh's own thread, in arrival order."""
+    return zenoh.handlers.Callback(call, indirect=False)
+
+
+@contextlib.contextmanager
+def signals_as_flag() -> Iterator[Callable[[], bool]]:
+    """Within the block, SIGINT and SIGTERM only set a flag, read with the function
+    yielded, so that a loop that writes files can stop at a safe point."""
+    caught: list[int] = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: caught.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield lambda: bool(caught)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+class Bus:
+    """A run's view of a Zenoh session; a context manager that closes it."""
+
+    def __init__(self, session: zenoh.Session, run: str) -> None:
+        self.session = session
+        self.run = run
+        self._events: queue.SimpleQueue[BusEvent] = queue.SimpleQueue()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._entities: list[Any] = []
+
+    @classmethod
+    def open(cls, config: zenoh.Config, run: str) -> Bus:
+        """Open a session (``SessionError`` if it cannot be) for run ``run``."""
+        return cls(open_session(config), run)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (its tokens vanish at once)."""
+        if self.session.is_closed():
+            return
+        for entity in [*self._entities, *self._publishers.values()]:
+            entity.undeclare()
+        self._entities.clear()
+        self._publishers.clear()
+        self.session.close()
+
+    # --- input --------------------------------------------------------------------------
+
+    def _incoming(self, channel: str) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            if (key := _key_of(sample)) is not None:
+                self._events.put(Incoming(channel, key, sample.payload.to_bytes()))
+        return on_sample
+
+    def subscribe(self, key: str, channel: str) -> zenoh.Subscriber:
+        """Subscribe to ``key``; its samples arrive as ``Incoming(channel, ...)``. The
+        subscriber lives until ``unsubscribe`` or ``close``."""
+        sub = self.session.declare_subscriber(key, _direct(self._incoming(channel)))
+        self._entities.append(sub)
+        return sub
+
+    def unsubscribe(self, sub: zenoh.Subscriber) -> None:
+        """Undeclare a subscriber made by ``subscribe``."""
+        self._entities.remove(sub)
+        sub.undeclare()
+
+    def watch(self, role: str) -> None:
+        """Report every process of ``role`` that is there now or comes or goes, as
+        ``Presence`` events."""
+        def on_token(sample: zenoh.Sample) -> None:
+            if (key := _key_of(sample)) is not None:
+                alive = sample.kind == zenoh.SampleKind.PUT
+                self._events.put(Presence(key.channel, key.robot, alive))
+
+        self._entities.append(self.session.liveliness().declare_subscriber(
+            alive_key(self.run, role, "*"), _direct(on_token), history=True))
+
+    def query(self, key: str, channel: str, parameters: dict[str, str],
+              timeout_s: float = 10.0) -> None:
+        """Ask the queryables of ``key``; their replies arrive as ``Incoming(channel,
+        ...)``, all of them and in order (no consolidation: a queryable may send several
+        payloads on one key), error replies are logged."""
+        on_sample = self._incoming(channel)
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            if reply.ok is not None:
+                on_sample(reply.ok)
+            elif reply.err is not None:
+                log.warning("query %s: %s", key, reply.err.payload.to_string())
+
+        self.session.get(zenoh.Selector(key, zenoh.Parameters(parameters)),
+                         _direct(on_reply), timeout=timeout_s,
+                         consolidation=zenoh.ConsolidationMode.NONE)  # every reply
+
+    def fetch(self, key: str, timeout_s: float) -> bytes:
+        """The first reply to a query of ``key``, waiting at most ``timeout_s``; raise
+        ``SessionError`` on an error reply or when none comes."""
+        for reply in self.session.get(key, timeout=timeout_s):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            if reply.err is not None:
+                raise SessionError(reply.err.payload.to_string())
+        raise SessionError(f"no answer on {key} within {timeout_s:g} s")
+
+    def next(self, timeout_s: float | None) -> BusEvent | None:
+        """The next event, waiting at most ``timeout_s`` (None: no limit); None if none."""
+        try:
+            return self._events.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    # --- output -------------------------------------------------------------------------
+
+    def announce(self, role: str, ident: int) -> None:
+        """Declare this process's liveliness token."""
+        self._entities.append(self.session.liveliness().declare_token(
+            alive_key(self.run, role, ident)))
+
+    def answer(self, key: str, respond: Callable[[zenoh.Query], None]) -> None:
+        """Serve queries of ``key`` with ``respond(query)``, which runs on a Zenoh thread
+        (it must only read state that is safe to share)."""
+        def on_query(q: zenoh.Query) -> None:
+            with q:
+                try:
+                    respond(q)
+                except Exception as err:  # a failing reply must not kill Zenoh's thread
+                    log.error("answering %s: %s", key, err)
+                    q.reply_err(str(err))
+
+        self._entities.append(self.session.declare_queryable(key, _direct(on_query)))
+
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish ``payload`` on ``key`` (reliably, blocking under congestion)."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publishers[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK)
+        try:
+            pub.put(payload)
+        except zenoh.ZError as err:
+            raise SessionError(f"cannot publish on {key}: {zenoh_reason(err)}") from None
+
+
+def decode_incoming(ev: Incoming, expect: type, run: str) -> Any:
+    """Decode and validate ``ev`` as a message of type ``expect`` of run ``run`` whose
+    sender id is the robot id of its key; raise ``ProtocolError`` otherwise."""
+    msg = decode(ev.payload, expect=expect)
+    if msg.run != run:
+        raise ProtocolError(f"message of run {msg.run!r}, not {run!r}")
+    if msg.sender != ev.key.robot:
+        raise ProtocolError(f"sender id {msg.sender} does not match its key ({ev.key.robot})")
+    return msg

@@ -1,0 +1,113 @@
+"""The Zenoh configuration every process of a run builds the same way, and opening it.
+
+Options in the zenoh-examples style: ``add_config_arguments(parser)`` adds
+``--connect``, ``--listen``, ``--zenoh-config`` and ``--connect-timeout``;
+``config_from_args(args)`` turns them into a ``zenoh.Config``. A process is a peer and
+multicast scouting is off unless the config file says otherwise; gossip scouting (on
+by default) lets the peers that connect to the world find each other and link up
+directly, which they must: peers do not relay for each other (DESIGN.md section 8).
+
+Every ``--connect`` endpoint must answer within ``--connect-timeout`` seconds, else
+``open_session`` raises ``SessionError`` with a one-line reason instead of waiting
+forever.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+DEFAULT_CONNECT_TIMEOUT_S = 5.0
+_RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+
+
+class SessionError(Exception):
+    """Zenoh could not be set up or reached; ``str(err)`` is one line for the user."""
+
+
+def zenoh_reason(err: BaseException) -> str:
+    """A Zenoh error as one line, without the Rust source location."""
+    text = _RUST_LOCATION.sub("", str(err))
+    return " ".join(text.split()) or type(err).__name__
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the Zenoh options shared by every process."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument("--connect", "-e", metavar="ENDPOINT", action="append", default=[],
+                       help="endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    group.add_argument("--listen", "-l", metavar="ENDPOINT", action="append", default=[],
+                       help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    group.add_argument("--zenoh-config", metavar="FILE", type=Path,
+                       help="a Zenoh JSON5 configuration file; --connect and --listen "
+                       "replace its endpoints")
+    group.add_argument("--connect-timeout", metavar="S", type=float,
+                       default=DEFAULT_CONNECT_TIMEOUT_S,
+                       help="give up when a --connect endpoint does not answer within S "
+                            f"seconds (default: {DEFAULT_CONNECT_TIMEOUT_S:g})")
+
+
+def _get(config: zenoh.Config, key: str) -> Any:
+    """A configuration value (``Config.get_json`` gives it as JSON text)."""
+    return json.loads(config.get_json(key))
+
+
+def _unset(config: zenoh.Config, key: str) -> bool:
+    return _get(config, key) is None
+
+
+def _insert(config: zenoh.Config, key: str, value: Any) -> None:
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as err:
+        raise SessionError(f"zenoh {key}: {zenoh_reason(err)}") from None
+
+
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
+    """The Zenoh configuration of ``args`` (see the module docstring)."""
+    return build_config(args.connect, args.listen, args.zenoh_config, args.connect_timeout)
+
+
+def build_config(connect: list[str], listen: list[str], file: Path | None = None,
+                 connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S) -> zenoh.Config:
+    """A peer's configuration: ``file`` (if any), then the endpoints given."""
+    if connect_timeout_s <= 0:
+        raise SessionError(f"--connect-timeout must be > 0, got {connect_timeout_s:g}")
+    try:
+        config = zenoh.Config.from_file(str(file)) if file is not None else zenoh.Config()
+    except zenoh.ZError as err:
+        raise SessionError(f"zenoh config {file}: {zenoh_reason(err)}") from None
+    if _unset(config, "mode"):
+        _insert(config, "mode", "peer")
+    if _unset(config, "scouting/multicast/enabled"):
+        _insert(config, "scouting/multicast/enabled", False)
+    if connect:
+        _insert(config, "connect/endpoints", list(connect))
+    if listen:
+        _insert(config, "listen/endpoints", list(listen))
+    if _get(config, "connect/endpoints"):
+        if _unset(config, "connect/exit_on_failure"):
+            _insert(config, "connect/exit_on_failure", True)
+        if _unset(config, "connect/timeout_ms"):
+            _insert(config, "connect/timeout_ms", round(connect_timeout_s * 1000))
+    return config
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    """Open a session; raise ``SessionError`` if an endpoint cannot be reached or used."""
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as err:
+        endpoints = ", ".join(_get(config, "connect/endpoints") or []) or "-"
+        reason = zenoh_reason(err)
+        if "Unable to connect" in reason:
+            timeout = (_get(config, "connect/timeout_ms") or 0) / 1000
+            raise SessionError(f"cannot connect to {endpoints}: no answer within "
+                               f"{timeout:g} s (is the world running and listening there?)"
+                               ) from None
+        raise SessionError(f"cannot open a zenoh session: {reason}") from None

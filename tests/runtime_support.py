@@ -1,0 +1,128 @@
+"""Helpers of the runtime tests: small scenario files, `cslam` processes that are always
+cleaned up, and a look at which processes of a run are still there.
+
+Everything talks on 127.0.0.1, on ports chosen at run time, with multicast scouting
+off (the runtime's default).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from types import TracebackType
+from typing import Self
+
+Robot = tuple[int, tuple[float, float, float], list[tuple[float, float]]]
+
+ONE: list[Robot] = [(1, (10.0, 10.0, 0.0), [(40.0, 10.0), (40.0, 40.0)])]
+TWO: list[Robot] = [*ONE, (2, (20.0, 12.0, 3.14), [(10.0, 40.0), (40.0, 40.0)])]
+THREE: list[Robot] = [*TWO, (3, (30.0, 20.0, 1.57), [(30.0, 50.0), (10.0, 10.0)])]
+SIX: list[Robot] = [  # two triangles of neighbours that pass each other
+    (1, (15.0, 15.0, 0.0), [(45.0, 15.0), (45.0, 45.0)]),
+    (2, (30.0, 10.0, 1.57), [(30.0, 50.0), (10.0, 30.0)]),
+    (3, (45.0, 15.0, 3.14), [(15.0, 15.0), (15.0, 45.0)]),
+    (4, (15.0, 45.0, 0.0), [(45.0, 45.0), (45.0, 15.0)]),
+    (5, (30.0, 50.0, -1.57), [(30.0, 10.0), (50.0, 30.0)]),
+    (6, (45.0, 45.0, 3.14), [(15.0, 45.0), (15.0, 15.0)]),
+]
+
+
+def write_scenario(path: Path, robots: list[Robot], steps: int = 30, seed: int = 5,
+                   particles: int = 15, method: str = "posterior") -> Path:
+    """A scenario in a 60 m x 60 m world with 30 landmarks drawn from the seed."""
+    lines = [f'name = "{path.stem}"', f"seed = {seed}", f"steps = {steps}", "",
+             "[world]", "size = [60.0, 60.0]", "landmark_count = 30", "",
+             "[filter]", f"particles = {particles}", "",
+             "[consensus]", f'method = "{method}"', ""]
+    for rid, start, waypoints in robots:
+        lines += ["[[robots]]", f"id = {rid}", f"start = {list(start)}",
+                  f"waypoints = {[list(w) for w in waypoints]}", ""]
+    path.write_text("\n".join(lines))
+    return path
+
+
+def new_run_id() -> str:
+    """A run id no other test uses (it also names the run's processes)."""
+    return f"test-{uuid.uuid4().hex[:12]}"
+
+
+def cslam(*args: str) -> list[str]:
+    """The command line of ``cslam <args>`` in this interpreter."""
+    return [sys.executable, "-m", "cslam", *args]
+
+
+def processes_of(run: str) -> list[int]:
+    """The ids of the processes whose command line names run ``run``."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if any(run.encode() in arg for arg in argv):
+            found.append(int(entry.name))
+    return found
+
+
+def wait_until(check: Callable[[], bool], timeout_s: float, what: str) -> None:
+    """Poll ``check`` until it holds; fail the test after ``timeout_s``."""
+    until = time.monotonic() + timeout_s
+    while not check():
+        if time.monotonic() > until:
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def rows(out: Path) -> list[dict[str, str]]:
+    """The rows of a results folder's metrics.csv (none if there is none yet)."""
+    path = out / "metrics.csv"
+    if not path.exists():
+        return []
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+class Processes:
+    """`cslam` processes started by a test, each in its own process group; on leaving
+    the ``with`` block every one still running, and every process of the runs they
+    named, is killed."""
+
+    def __init__(self) -> None:
+        self.started: list[subprocess.Popen[str]] = []
+        self.runs: list[str] = []
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        for proc in self.started:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+        for run in self.runs:
+            for pid in processes_of(run):
+                os.kill(pid, signal.SIGKILL)
+
+    def start(self, *args: str, run: str) -> subprocess.Popen[str]:
+        """Start ``cslam <args>`` of run ``run``, its output captured."""
+        self.runs.append(run)
+        proc = subprocess.Popen(cslam(*args), stdin=subprocess.DEVNULL,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+        self.started.append(proc)
+        return proc
+
+    def finish(self, proc: subprocess.Popen[str], timeout_s: float) -> tuple[int, str]:
+        """Wait for ``proc``; return its exit code and its stderr."""
+        _, err = proc.communicate(timeout=timeout_s)
+        return proc.returncode, err

@@ -1,0 +1,99 @@
+"""What a user can break: an endpoint nobody listens on, a process killed mid-run,
+Ctrl-C to `cslam run`, agents that never come."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from cslam.launcher import free_port
+from tests.runtime_support import (
+    THREE,
+    TWO,
+    Processes,
+    new_run_id,
+    processes_of,
+    rows,
+    wait_until,
+    write_scenario,
+)
+
+
+@pytest.fixture
+def procs() -> Iterator[Processes]:
+    with Processes() as p:
+        yield p
+
+
+@pytest.mark.parametrize("command", [["agent", "--id=1"], ["record"]])
+def test_an_unreachable_endpoint_is_a_clear_error_within_seconds(
+        procs: Processes, command: list[str]) -> None:
+    run = new_run_id()
+    started = time.monotonic()
+    proc = procs.start(*command, f"--run={run}", f"--connect=tcp/127.0.0.1:{free_port()}",
+                       "--listen=tcp/127.0.0.1:0", "--connect-timeout=1", run=run)
+    code, err = procs.finish(proc, timeout_s=30)
+    assert code == 2
+    assert time.monotonic() - started < 10
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "cannot connect to tcp/127.0.0.1:" in lines[0], err
+
+
+def test_a_world_whose_agents_never_come_gives_up_with_their_names(
+        procs: Processes, tmp_path: Path) -> None:
+    run = new_run_id()
+    scenario = write_scenario(tmp_path / "two.toml", TWO)
+    proc = procs.start("world", f"--scenario={scenario}", f"--run={run}",
+                       f"--listen=tcp/127.0.0.1:{free_port()}", "--join-timeout=1",
+                       "--log-level=warning", run=run)
+    code, err = procs.finish(proc, timeout_s=30)
+    assert code == 2
+    assert "the agents of robots 1, 2 did not join within 1 s" in err
+
+
+def test_killing_an_agent_mid_run_lets_the_others_finish_without_waiting(
+        procs: Processes, tmp_path: Path) -> None:
+    run, out = new_run_id(), tmp_path / "out"
+    scenario = write_scenario(tmp_path / "three.toml", THREE, steps=150)
+    deadline_s = 30.0
+    proc = procs.start("run", f"--scenario={scenario}", f"--out={out}", f"--run={run}",
+                       f"--deadline={deadline_s:g}", "--quiet", run=run)
+    wait_until(lambda: sum(r["robot"] == "2" for r in rows(out)) >= 10, 60,
+               "ten rows of robot 2")
+
+    [pid] = [pid for pid in processes_of(run)
+             if b"--id=2" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+    killed = time.monotonic()
+    os.kill(pid, signal.SIGKILL)  # as a crash would
+    code, err = procs.finish(proc, timeout_s=120)
+    assert code == 0, err
+    assert "agent 2 exited with signal 9" in err
+    assert time.monotonic() - killed < deadline_s  # nobody waited for the dead agent
+    assert processes_of(run) == []
+    last = {k: max(int(r["timestep"]) for r in rows(out) if r["robot"] == k) for k in "123"}
+    assert last["1"] == last["3"] == 149
+    assert last["2"] < 149
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    assert any(e["kind"] == "process_leave" and (e["role"], e["id"]) == ("agent", 2)
+               for e in events)
+
+
+def test_ctrl_c_to_run_stops_every_child_and_writes_the_summary(
+        procs: Processes, tmp_path: Path) -> None:
+    run, out = new_run_id(), tmp_path / "out"
+    proc = procs.start("run", "--scenario=paper", "--steps=300", f"--out={out}",
+                       f"--run={run}", "--quiet", run=run)  # some 10 s, if not stopped
+    wait_until(lambda: len(rows(out)) >= 20, 60, "twenty rows")
+    proc.send_signal(signal.SIGINT)
+    code, err = procs.finish(proc, timeout_s=60)
+    assert code == 130, err
+    assert processes_of(run) == []
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["totals"]["rows"] >= 20
+    assert summary["totals"]["rows"] == len(rows(out))

@@ -1,0 +1,230 @@
+"""The pure pieces of the runtime: keys, Zenoh configuration, header peeking, byte
+accounting, the inbox's delivery rules and the sensor-data gate (no network)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from agents.agent import Phase
+from agents.gate import SenseGate
+from agents.inbox import Envelope, Inbox
+from agents.process import Recent
+from protocol import ConsensusDone, ProtocolError, decode, encode, peek
+from protocol.accounting import ANY, COLUMNS, Ledger, traffic_table
+from protocol.keys import (
+    agent_key,
+    alive_key,
+    check_run,
+    parse_key,
+    robot_world_key,
+    world_key,
+)
+from protocol.session import SessionError, _get, build_config
+from tests.factories import consensus_msg, random_particles, sensor_data
+
+# --- keys ------------------------------------------------------------------------------
+
+
+def test_keys_are_built_under_the_run_and_parsed_back() -> None:
+    assert robot_world_key("r1", 3, "sense") == "cslam/r1/world/3/sense"
+    assert world_key("r1", "truth") == "cslam/r1/world/truth"
+    assert agent_key("r1", "*", "report") == "cslam/r1/agent/*/report"
+    assert alive_key("r1", "agent", 4) == "cslam/r1/alive/agent/4"
+    k = parse_key(agent_key("r1", 12, "consensus"))
+    assert (k.run, k.area, k.robot, k.channel) == ("r1", "agent", 12, "consensus")
+    assert parse_key(world_key("r1", "info")).robot == 0
+    k = parse_key(alive_key("r1", "recorder", 0))
+    assert (k.area, k.channel, k.robot) == ("alive", "recorder", 0)
+
+
+@pytest.mark.parametrize("key", ["other/r/agent/1/report", "cslam/r/agent/x/report",
+                                 "cslam/r/agent/1", "cslam/r/alive/ghost/1", "cslam/r/p/q/1/2"])
+def test_foreign_keys_are_refused(key: str) -> None:
+    with pytest.raises(ValueError, match="key"):
+        parse_key(key)
+
+
+@pytest.mark.parametrize("run", ["", "a/b", "a*", "x" * 65, "a b"])
+def test_run_ids_must_be_one_key_chunk(run: str) -> None:
+    with pytest.raises(ValueError, match="run id"):
+        check_run(run)
+
+
+# --- zenoh configuration ----------------------------------------------------------------
+
+
+def test_config_is_a_peer_without_multicast_that_gives_up_on_a_dead_endpoint() -> None:
+    cfg = build_config(["tcp/127.0.0.1:7447"], ["tcp/127.0.0.1:0"], connect_timeout_s=2.5)
+    assert _get(cfg, "mode") == "peer"
+    assert _get(cfg, "scouting/multicast/enabled") is False
+    assert _get(cfg, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert _get(cfg, "listen/endpoints") == ["tcp/127.0.0.1:0"]
+    assert _get(cfg, "connect/exit_on_failure") is True
+    assert _get(cfg, "connect/timeout_ms") == 2500
+
+
+def test_config_file_settings_win_over_the_defaults(tmp_path: Path) -> None:
+    f = tmp_path / "z.json5"
+    f.write_text('{ scouting: { multicast: { enabled: true } }, '
+                 'connect: { endpoints: ["tcp/127.0.0.1:1"], exit_on_failure: false } }')
+    cfg = build_config([], [], f)
+    assert _get(cfg, "scouting/multicast/enabled") is True
+    assert _get(cfg, "connect/exit_on_failure") is False
+    assert _get(build_config(["tcp/127.0.0.1:2"], [], f), "connect/endpoints") == [
+        "tcp/127.0.0.1:2"]
+
+
+@pytest.mark.parametrize("text", ["{ mode: 3 ", '{ modee: "peer" }'])
+def test_bad_config_files_and_endpoints_give_one_line(tmp_path: Path, text: str) -> None:
+    f = tmp_path / "bad.json5"
+    f.write_text(text)
+    with pytest.raises(SessionError) as err:
+        build_config([], [], f)
+    assert "\n" not in str(err.value) and ".rs:" not in str(err.value)
+    with pytest.raises(SessionError, match="connect/endpoints"):
+        build_config(["nonsense"], [])
+
+
+# --- peek ------------------------------------------------------------------------------
+
+
+def test_peek_reads_the_routing_header_only() -> None:
+    h = peek(encode(consensus_msg(random_particles(3, 2), sender=4, t=9, iteration=7)))
+    assert (h.kind, h.sender, h.t, h.iteration) == ("consensus", 4, 9, 7)
+    h = peek(encode(sensor_data(robot=2, t=5)))
+    assert (h.kind, h.sender, h.t, h.iteration) == ("sense", 0, 5, 0)
+    for bad in (b"", b"\x80", b"\x81\xa4kind\x01", bytes(64)):
+        with pytest.raises(ProtocolError):
+            peek(bad)
+
+
+# --- accounting ------------------------------------------------------------------------
+
+
+def test_ledger_counts_per_peer_and_kind_and_travels_as_a_message() -> None:
+    ledger = Ledger()
+    ledger.sent([2, 3], "consensus", 100)
+    ledger.sent([ANY], "report", 40)
+    ledger.replayed(2, "consensus", 100)
+    ledger.received(2, "consensus", 90)
+    ledger.received(2, "consensus", 10)
+    ledger.dropped(3, "done", 7)
+    stats = decode(encode(ledger.stats("r", "agent", 1, ["2: bad"])))
+    table = traffic_table(stats)
+    assert table["2"]["consensus"] == dict(zip(COLUMNS, [100, 1, 100, 1, 100, 2, 0, 0],
+                                               strict=True))
+    assert table["3"]["consensus"]["bytes_sent"] == 100
+    assert table["3"]["done"]["msgs_dropped"] == 1
+    assert table["*"]["report"]["bytes_sent"] == 40
+    assert stats.rejections == ("2: bad",)
+
+
+# --- inbox -----------------------------------------------------------------------------
+
+
+def _agent(t: int, iteration: int = 0) -> SimpleNamespace:
+    """What the inbox reads of an agent: at ``t``, iterating if ``iteration`` > 0."""
+    return SimpleNamespace(timestep=t, iteration=iteration,
+                           phase=Phase.ITERATING if iteration else Phase.IDLE)
+
+
+def _env(sender: int, t: int, iteration: int, kind: str = "consensus") -> Envelope:
+    return Envelope(sender, kind, t, iteration, f"{sender}/{t}/{iteration}/{kind}".encode())
+
+
+def _ready(inbox: Inbox, agent: SimpleNamespace) -> list[bytes]:
+    out = []
+    while (env := inbox.pop_ready(agent)) is not None:  # type: ignore[arg-type]
+        out.append(env.payload)
+    return out
+
+
+def test_inbox_delivers_only_a_neighbours_messages_of_that_timestep() -> None:
+    dropped: list[str] = []
+    inbox = Inbox(on_drop=lambda env, reason: dropped.append(reason))
+    inbox.on_sense(5, [2])
+    inbox.offer(_env(3, 5, 1))  # not a neighbour at 5
+    inbox.offer(_env(2, 5, 1))
+    inbox.offer(_env(2, 5, 1))  # a second copy
+    assert _ready(inbox, _agent(5, 1)) == [b"2/5/1/consensus"]
+    assert dropped == ["duplicate", "robot 3 is not a neighbour at timestep 5"]
+
+
+def test_inbox_holds_what_the_agent_does_not_need_yet() -> None:
+    inbox = Inbox()
+    inbox.on_sense(5, [2])
+    done = ConsensusDone.KIND
+    inbox.offer(_env(2, 5, 2))  # the state of iteration 2, while we are at 1
+    inbox.offer(_env(2, 5, 1, done))  # "done after 1" matters from iteration 2
+    inbox.offer(_env(2, 6, 1))  # the next timestep: its sensor data is not in
+    assert _ready(inbox, _agent(5, 1)) == []
+    assert _ready(inbox, _agent(5, 2)) == [b"2/5/2/consensus", b"2/5/1/done"]
+    inbox.on_sense(6, [2])
+    assert _ready(inbox, _agent(5)) == []  # finished 5, not started 6
+    assert _ready(inbox, _agent(6, 1)) == [b"2/6/1/consensus"]
+
+
+def test_inbox_hands_over_what_is_left_once_the_agent_finished_the_timestep() -> None:
+    dropped: list[str] = []
+    inbox = Inbox(on_drop=lambda env, reason: dropped.append(reason))
+    inbox.on_sense(5, [2, 3])
+    inbox.offer(_env(3, 5, 4, ConsensusDone.KIND))
+    assert _ready(inbox, _agent(5, 4)) == []
+    assert _ready(inbox, _agent(5)) == [b"3/5/4/done"]  # finished at 4
+    inbox.on_sense(6, [])
+    inbox.on_sense(7, [])
+    inbox.offer(_env(2, 5, 5))  # timestep 5 is closed once the agent works on 7
+    assert _ready(inbox, _agent(7, 0)) == []
+    assert dropped == ["timestep 5 is over"]
+
+
+def test_inbox_lists_the_neighbours_of_open_timesteps_with_the_first_one() -> None:
+    inbox = Inbox()
+    inbox.on_sense(4, [1, 2])
+    inbox.on_sense(5, [2, 3])
+    assert inbox.neighbours() == {1: 4, 2: 4, 3: 5}
+    assert inbox.neighbours_at(5) == {2, 3}
+    inbox.pop_ready(_agent(6, 1))  # type: ignore[arg-type]  # closes 4
+    assert inbox.neighbours() == {2: 5, 3: 5}
+
+
+# --- sensor gate and recent messages ---------------------------------------------------
+
+
+def test_sense_gate_waits_for_the_neighbours_reports_of_the_timestep_before() -> None:
+    gate = SenseGate(wait_s=1.0)
+    nbrs = {4: [2, 3]}
+    gate.add(5, b"s5", now=0.0)
+    gate.add(None, b"junk", now=0.0)
+    assert gate.pop_ready(0.1, lambda t: nbrs.get(t, []), {2, 3}) is None
+    gate.reported(2, 4)
+    assert gate.unreported(4, [2, 3, 9], {2, 3}) == [3]  # 9 is not there
+    assert gate.pop_ready(0.1, lambda t: nbrs.get(t, []), {2, 3}) is None
+    assert gate.pop_ready(0.1, lambda t: nbrs.get(t, []), {2}) == b"s5"  # 3 left
+    assert gate.pop_ready(0.1, lambda t: nbrs.get(t, []), {2}) == b"junk"
+    gate.add(6, b"s6", now=1.0)
+    assert gate.deadline() == 2.0
+    assert gate.pop_ready(2.0, lambda t: [7], {7}) == b"s6"  # waited long enough
+    assert gate.pop_ready(2.0, lambda t: [], set()) is None
+
+
+def test_recent_keeps_two_timesteps_of_the_messages_meant_for_a_robot() -> None:
+    recent = Recent(keep=2)
+    recent.add(3, "consensus", (2,), b"a")
+    recent.add(4, "consensus", (2, 5), b"b")
+    recent.add(4, "done", (5,), b"c")
+    assert recent.since(3, 2) == [("consensus", b"a"), ("consensus", b"b")]
+    recent.add(5, "consensus", (2,), b"d")
+    assert recent.since(0, 2) == [("consensus", b"b"), ("consensus", b"d")]
+    assert recent.since(4, 5) == [("consensus", b"b"), ("done", b"c")]
+
+
+def test_an_empty_ledger_is_a_valid_stats_message() -> None:
+    stats = decode(encode(Ledger().stats("r", "world", 0)))
+    assert np.asarray(stats.counts).shape == (0, len(COLUMNS))
+    assert json.dumps(traffic_table(stats)) == "{}"
