@@ -11,6 +11,7 @@ import argparse
 import functools
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -52,6 +53,11 @@ def add_scenario_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, help="random seed of the run")
     p.add_argument("--association", choices=["known", "unknown"],
                    help="landmark data association")
+    p.add_argument("--dataset", metavar="PATH", type=Path,
+                   help="replay a recorded dataset folder (UTIAS MRCLAM format) instead "
+                        "of simulating --scenario")
+    p.add_argument("--duration", metavar="S", type=float,
+                   help="with --dataset: seconds of the recording to replay (default: all)")
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:
@@ -65,10 +71,19 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
 
 def resolve_scenario(args: argparse.Namespace) -> Scenario:
     """The scenario named by the options, with the command-line overrides applied."""
+    from world.replay import dataset_scenario
     from world.scenario import ScenarioError, load_scenario
 
+    dataset = getattr(args, "dataset", None)
+    duration = getattr(args, "duration", None)
     try:
-        scenario = load_scenario(args.scenario)
+        if dataset is not None:
+            scenario = dataset_scenario(dataset, association=args.association,
+                                        duration=duration, method=args.method)
+        elif duration is not None:
+            raise UserError("--duration goes with --dataset")
+        else:
+            scenario = load_scenario(args.scenario)
         return scenario.with_overrides(
             method=args.method, iterations=args.iterations, particles=args.particles,
             steps=args.steps, seed=args.seed, association=args.association)
@@ -101,9 +116,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     with Progress("[progress.description]{task.description}", BarColumn(),
                   MofNCompleteColumn(), TimeElapsedColumn(), console=console,
                   transient=True, disable=args.quiet) as progress:
-        task = progress.add_task(
-            f"{scenario.name} · {scenario.consensus.method}", total=scenario.steps)
+        task = progress.add_task(f"{scenario.name} · {scenario.consensus.method}", total=None)
         summary = simulate(scenario, out,
+                           on_start=lambda info: progress.update(task, total=info.steps),
                            on_step=lambda t: progress.update(task, completed=t + 1))
     if not args.quiet:
         out_console = stdout_console()
@@ -154,7 +169,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 DEFAULT_DEADLINE_S = 10.0  # lock-step: generous, so that a run gives the one-process result
 REALTIME_DEADLINE_S = 0.1
-SCENARIO_OVERRIDES = ("method", "iterations", "particles", "steps", "seed", "association")
 
 
 def _run_id(text: str) -> str:
@@ -239,14 +253,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     run = _run_id(args.run or uuid.uuid4().hex[:8])
     if args.rate <= 0:
         raise UserError(f"--rate must be > 0, got {args.rate:g}")
-    world_options = [f"--scenario={args.scenario}"] + [
-        f"--{name}={getattr(args, name)}" for name in SCENARIO_OVERRIDES
-        if getattr(args, name) is not None]
-    if args.realtime:
-        world_options += ["--realtime", f"--rate={args.rate:g}"]
-    children = plan([r.id for r in scenario.robots], world_options, run, out.absolute(),
-                    _deadline(args), args.zenoh_config, progress=not args.quiet)
-    failures, fatal = run_children(children)
+    from world.replay import scenario_robot_ids
+    from world.scenario import dump_scenario
+
+    with tempfile.TemporaryDirectory(prefix="cslam-run-") as tmp:
+        # The world gets the scenario as resolved here, overrides and dataset included.
+        resolved = Path(tmp) / "scenario.toml"
+        resolved.write_text(dump_scenario(scenario))
+        world_options = [f"--scenario={resolved}"]
+        if args.realtime:
+            world_options += ["--realtime", f"--rate={args.rate:g}"]
+        children = plan(scenario_robot_ids(scenario), world_options, run, out.absolute(),
+                        _deadline(args), args.zenoh_config, progress=not args.quiet)
+        failures, fatal = run_children(children)
     for line in failures:
         print(f"cslam: warning: {line}", file=sys.stderr)
     summary = read_summary(out)
@@ -260,14 +279,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 @_process_command
 def cmd_world(args: argparse.Namespace) -> int:
     from world.process import Stepping, serve
-    from world.simulation import World
+    from world.replay import load_world
 
     scenario = resolve_scenario(args)
     if args.rate <= 0:
         raise UserError(f"--rate must be > 0, got {args.rate:g}")
     stepping = Stepping(realtime=args.realtime, rate=args.rate, deadline_s=_deadline(args),
                         join_timeout_s=args.join_timeout, expect_recorder=args.expect_recorder)
-    serve(World(scenario, _run_id(args.run)), stepping, _session(args))
+    serve(load_world(scenario, _run_id(args.run)), stepping, _session(args))
     return 0
 
 

@@ -179,11 +179,13 @@ def position_error(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def ate_rmse(errors: np.ndarray) -> float:
-    """Absolute trajectory error: root-mean-square of position errors.
+    """Absolute trajectory error: root-mean-square of position errors, over the finite
+    ones (a NaN marks a timestep without ground truth).
 
-    Parameters: ``errors`` shape (T,) in metres. Returns NaN for an empty array.
+    Parameters: ``errors`` shape (T,) in metres. Returns NaN when none is finite.
     """
     errors = np.asarray(errors, dtype=float).ravel()
+    errors = errors[np.isfinite(errors)]
     if not errors.size:
         return math.nan
     return float(np.sqrt(np.mean(errors * errors)))

@@ -297,10 +297,12 @@ class Recorder:
         if not where.size:
             self._unknown(rep, f"robot {rep.sender} is not in the ground truth")
             return
-        self._write_row(self._info, gt, gt.poses[where[0]], rep)
+        self._write_row(self._info, gt, gt.poses[where[0]], bool(gt.valid[where[0]]), rep)
 
     def _write_row(self, info: WorldInfo, gt: GroundTruth, true_pose: np.ndarray,
-                   rep: Report) -> None:
+                   valid: bool, rep: Report) -> None:
+        """One metrics row and its TUM lines; where the true pose is unknown (``valid``
+        false) the pose error is left empty and no ground-truth line is written."""
         k, t = rep.sender, rep.t
         start = info.starts[self._index[rep.frame]]
         pose = se2_to_world(start, rep.pose)
@@ -310,7 +312,8 @@ class Recorder:
             timestep=t, time=gt.time, robot=k, method=info.method, mode=rep.mode,
             neighbours=";".join(str(int(j)) for j in rep.nbr_ids),
             map_error=mm.mean_error, map_rmse=mm.rmse,
-            pose_error=float(position_error(pose, true_pose)), coverage=mm.coverage,
+            pose_error=float(position_error(pose, true_pose)) if valid else math.nan,
+            coverage=mm.coverage,
             iterations=rep.iterations, compute_ms=rep.compute_ms, wait_ms=rep.wait_ms,
             bytes_sent=rep.bytes_sent, bytes_recv=rep.bytes_recv, msgs_sent=rep.msgs_sent,
             msgs_recv=rep.msgs_recv, spurious=mm.spurious, frame=rep.frame)
@@ -322,7 +325,8 @@ class Recorder:
             self._tum_unsorted.add(k)
         self._tum_last[k] = max(gt.time, self._tum_last.get(k, -math.inf))
         est_f.write(_tum_line(gt.time, pose))
-        gt_f.write(_tum_line(gt.time, true_pose))
+        if valid:
+            gt_f.write(_tum_line(gt.time, true_pose))
         est_f.flush()
         gt_f.flush()
 

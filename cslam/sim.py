@@ -9,16 +9,19 @@ from pathlib import Path
 
 from cslam.driver import LocalNetwork
 from cslam.recorder import Recorder
+from protocol import WorldInfo
 from world.replay import load_world
 from world.scenario import Scenario
 
 
 def simulate(scenario: Scenario, out_dir: Path, *, run_id: str | None = None,
+             on_start: Callable[[WorldInfo], None] | None = None,
              on_step: Callable[[int], None] | None = None) -> dict:
     """Run a scenario (simulated, or a dataset replayed) to the end, writing the results
     folder; return the summary.
 
-    ``on_step`` is called with each finished timestep (for progress display). If the
+    ``on_start`` gets the world's description (its ``steps`` is the run's length) and
+    ``on_step`` each finished timestep (for progress display). If the
     run is interrupted, every finished timestep is already on disk and the summary is
     still written.
     """
@@ -27,7 +30,10 @@ def simulate(scenario: Scenario, out_dir: Path, *, run_id: str | None = None,
     network = LocalNetwork([world.agent_config(k) for k in world.robot_ids])
     started = time.perf_counter()
     with Recorder(out_dir) as recorder:
-        recorder.on_world(world.info())
+        info = world.info()
+        recorder.on_world(info)
+        if on_start is not None:
+            on_start(info)
         try:
             while (ws := world.step()) is not None:
                 recorder.on_truth(ws.truth)

@@ -220,7 +220,9 @@ class GroundTruth:
     """The true state at timestep ``t``, for the recorder only (never sent to agents).
 
     ``links[a, b]`` is the signal strength between robots ``robot_ids[a]`` and
-    ``robot_ids[b]`` (0: no link); ``detects[a, b]`` is true when a detects b."""
+    ``robot_ids[b]`` (0: no link); ``detects[a, b]`` is true when a detects b;
+    ``valid[a]`` is false where robot a's true pose is not known at this time (recorded
+    data: a gap of the motion capture) and ``poses[a]`` only holds the last known one."""
 
     KIND: ClassVar[str] = "truth"
     run: str = scalar(str)
@@ -231,6 +233,7 @@ class GroundTruth:
     poses: np.ndarray = array(*F64, shape=("K", 3))
     links: np.ndarray = array(*F64, shape=("K", "K"))
     detects: np.ndarray = array("|b1", shape=("K", "K"))
+    valid: np.ndarray = array("|b1", shape=("K",))
     final: bool = scalar(bool)
 
     def __post_init__(self) -> None:

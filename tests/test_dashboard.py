@@ -36,7 +36,7 @@ def truth(t: int, links: list[list[float]], detects: list[list[bool]]) -> Ground
     return GroundTruth(run="dash", sender=0, t=t, time=0.2 * t,
                        robot_ids=np.array([1, 2, 3], I32), poses=np.zeros((3, 3)),
                        links=np.array(links, float), detects=np.array(detects, bool),
-                       final=False)
+                       valid=np.ones(3, bool), final=False)
 
 
 def fed() -> DashboardState:

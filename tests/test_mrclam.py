@@ -347,8 +347,8 @@ def test_truth_of_a_robot_whose_recording_ended_is_held_and_marked(tmp_path: Pat
     info = world.info()
     np.testing.assert_allclose(info.starts[:, :2], [[k, 0.0] for k in range(1, 6)])
     steps = steps_of(world)
-    assert [bool(st.truth_valid[0]) for st in steps] == [True] * 5 + [False] * 6
-    assert all(st.truth_valid[1:].all() for st in steps)
+    assert [bool(st.truth.valid[0]) for st in steps] == [True] * 5 + [False] * 6
+    assert all(st.truth.valid[1:].all() for st in steps)
     np.testing.assert_allclose(steps[-1].truth.poses[0], [1.08, 0.0, 0.5])
     np.testing.assert_allclose(steps[-1].truth.poses[1], [2.2, 0.0, 0.0])
 
@@ -484,7 +484,7 @@ def test_the_excerpt_loads_with_its_known_barcodes() -> None:
 
 def _ate(out: Path, world: ReplayWorld) -> dict[int, float]:
     """Per robot: RMSE of metrics.csv's pose_error over the rows with valid truth."""
-    valid = np.stack([st.truth_valid for st in steps_of(world)])
+    valid = np.stack([st.truth.valid for st in steps_of(world)])
     errors: dict[int, list[float]] = {}
     with (out / "metrics.csv").open() as f:
         for row in csv.DictReader(f):
@@ -519,7 +519,7 @@ def test_the_full_dataset_6_replays_with_known_association(tmp_path: Path) -> No
     s = dataset_scenario(FULL, association="known", method="single")
     world = ReplayWorld(s, "r", data)
     assert world.steps == 4421  # 884 s
-    valid = np.stack([st.truth_valid for st in steps_of(world)])
+    valid = np.stack([st.truth.valid for st in steps_of(world)])
     assert valid[:, 0].sum() == 3780  # robot 1's truth ends 128 s early
     summary = simulate(s, tmp_path / "out")
     ate = _ate(tmp_path / "out", ReplayWorld(s, "v", data))

@@ -13,6 +13,7 @@ import csv
 import json
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +48,8 @@ def truth(t: int, poses: Sequence[Sequence[float]], link: float = 0.0,
     return GroundTruth(run="r", sender=0, t=t, time=0.2 * t,
                        robot_ids=np.array(robot_ids, dtype="<i4"),
                        poses=np.array(poses, dtype="<f8"), links=links,
-                       detects=np.zeros((k, k), dtype=bool), final=False)
+                       detects=np.zeros((k, k), dtype=bool), valid=np.ones(k, bool),
+                       final=False)
 
 
 def report(sender: int, t: int, pose: Sequence[float], *, frame: int | None = None,
@@ -425,3 +427,24 @@ def test_rejections_that_do_not_name_a_robot(tmp_path: Path) -> None:
          "peer": "x", "reason": "too large"},
         {"time": pytest.approx(0.8), "timestep": 4, "kind": "rejected", "robot": 1,
          "reason": "garbled"}]
+
+
+def test_rows_without_ground_truth_have_no_pose_error_and_no_truth_line(
+        tmp_path: Path) -> None:
+    with Recorder(tmp_path) as rec:
+        rec.on_world(world_info())
+        for t in range(3):
+            gt = truth(t, [[10.0 + t, 20.0, 0.0], [50.0, 50.0, 0.0]])
+            if t == 1:  # robot 1's motion capture lost it
+                gt = replace(gt, valid=np.array([False, True]))
+            rec.on_truth(gt)
+            rec.on_report(report(1, t, [0.0, 0.0, 0.0]))
+            rec.on_report(report(2, t, [0.0, 0.0, 0.0]))
+        summary = rec.close()
+    rows = [r for r in csv.DictReader((tmp_path / "metrics.csv").open()) if r["robot"] == "1"]
+    assert [r["pose_error"] == "" for r in rows] == [False, True, False]
+    assert len((tmp_path / "trajectories/robot1.gt.tum").read_text().splitlines()) == 2
+    assert len((tmp_path / "trajectories/robot1.est.tum").read_text().splitlines()) == 3
+    errors = [float(r["pose_error"]) for r in rows if r["pose_error"]]
+    assert summary["robots"]["1"]["ate_rmse_m"] == pytest.approx(
+        math.sqrt(np.mean(np.square(errors))))

@@ -8,7 +8,6 @@ Pure computation; the world process is a thin shell around ``World`` or
 from world.mrclam import DatasetError, load_mrclam
 from world.radio import comm_types
 from world.replay import (
-    ReplayStep,
     ReplayWorld,
     dataset_scenario,
     load_world,
@@ -26,7 +25,6 @@ from world.simulation import World, WorldStep
 
 __all__ = [
     "DatasetError",
-    "ReplayStep",
     "ReplayWorld",
     "Scenario",
     "ScenarioError",

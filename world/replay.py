@@ -27,7 +27,7 @@ Ground truth (for the recorder only) is interpolated to each timestep's time (th
 heading unwrapped). A robot's truth is valid within its recording and at most
 ``TRUTH_MAX_AGE`` from a sample; elsewhere (after its recording ends, as robot 1's does
 128 s early in Dataset 6, or inside a gap of the motion capture) the pose is the last
-one held or the interpolation across the gap, and ``ReplayStep.truth_valid`` is False.
+one held or the interpolation across the gap, and ``GroundTruth.valid`` is False.
 ``WorldInfo.starts`` are the true poses at timestep 0; each agent starts at the origin
 of its own frame.
 
@@ -54,14 +54,6 @@ from world.simulation import World, WorldStep, agent_config
 
 TRUTH_MAX_AGE = 0.25  # s: truth farther from a sample (a gap of the motion capture) is invalid
 SNAP = 1e-6  # s: times this close are one (the recordings are stamped to the millisecond)
-
-
-@dataclass(frozen=True, eq=False)
-class ReplayStep(WorldStep):
-    """A ``WorldStep`` of a replay; ``truth_valid`` : shape (K,) bool, in robot order,
-    False where a robot's true pose is held or bridged over a gap (see the module)."""
-
-    truth_valid: np.ndarray
 
 
 # --- pure functions over one robot's recordings ----------------------------------------
@@ -247,7 +239,7 @@ class ReplayWorld:
                     else np.ones((k, k)) - np.eye(k))
         return np.where(self._drops.cuts(float(self.times[t])), 0.0, strength)
 
-    def step(self) -> ReplayStep | None:
+    def step(self) -> WorldStep | None:
         """The next timestep, or None once the final one has been produced."""
         t = self._t
         if t >= self.steps:
@@ -260,10 +252,9 @@ class ReplayWorld:
                   for k, robot in enumerate(self.robot_ids)}
         truth = GroundTruth(run=self.run, sender=WORLD_ID, t=t, time=time,
                             robot_ids=self._ids.copy(), poses=poses.copy(), links=links,
-                            detects=detects, final=final)
+                            detects=detects, valid=self._valid[t].copy(), final=final)
         self._t = t + 1
-        return ReplayStep(t=t, time=time, sensor=sensor, truth=truth, final=final,
-                          truth_valid=self._valid[t].copy())
+        return WorldStep(t=t, time=time, sensor=sensor, truth=truth, final=final)
 
     def _sense(self, k: int, robot: int, t: int, time: float, links: np.ndarray,
                detects: np.ndarray, final: bool) -> SensorData:

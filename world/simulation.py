@@ -164,7 +164,8 @@ class World:
                   for k, robot in enumerate(self.robot_ids)}
         truth = GroundTruth(run=self.run, sender=WORLD_ID, t=t, time=time,
                             robot_ids=self._ids.copy(), poses=poses.copy(), links=links,
-                            detects=detects, final=final)
+                            detects=detects, valid=np.ones(len(self._ids), bool),
+                            final=final)
         self._t, self._done = t + 1, final
         return WorldStep(t=t, time=time, sensor=sensor, truth=truth, final=final)
 
