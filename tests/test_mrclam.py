@@ -36,8 +36,12 @@ from world.scenario import (
 from world.simulation import World
 
 EXCERPT = Path(__file__).parent / "data" / "mrclam6_excerpt"
-FULL = Path(os.environ.get("CSLAM_MRCLAM6", Path(__file__).resolve().parents[2]
-                           / "shared" / "data" / "mrclam" / "MRCLAM_Dataset6"))
+# The full Dataset 6: $CSLAM_MRCLAM6, else the project's shared data folder next to the
+# checkout (or the workplace's, for clones made elsewhere).
+_CANDIDATES = [Path(__file__).resolve().parents[2] / "shared/data/mrclam/MRCLAM_Dataset6",
+               Path("/work/shared/data/mrclam/MRCLAM_Dataset6")]
+FULL = Path(os.environ.get("CSLAM_MRCLAM6") or next(
+    (c for c in _CANDIDATES if c.is_dir()), _CANDIDATES[0]))
 T0 = 1_000_000.0  # the synthetic datasets' clock
 HEADER = ("# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\n"
           "# produced by a test\n# Data Format:\n# columns\n")
