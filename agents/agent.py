@@ -22,6 +22,7 @@ from enum import Enum
 
 import numpy as np
 
+from agents.compact import CompactCodec
 from agents.consensus import (
     NeighbourView,
     add_missing_landmarks,
@@ -49,6 +50,7 @@ from agents.particles import ParticleSet
 from agents.se2 import compose, inverse, mean_pose, pose_from_detection, wrap_angle
 from protocol import (
     AgentConfig,
+    ConsensusCompact,
     ConsensusDone,
     ConsensusMsg,
     ProtocolError,
@@ -201,6 +203,7 @@ class Agent:
         self._compute_s = 0.0
         self._mark = 0.0
         self.left: set[int] = set()
+        self._codec = CompactCodec(config.robot)
 
     @property
     def deadline(self) -> float | None:
@@ -262,13 +265,15 @@ class Agent:
         current = self._finished_t + 1
         try:
             msg = decode(ev.payload)
-            if not isinstance(msg, ConsensusMsg | ConsensusDone):
+            if not isinstance(msg, ConsensusMsg | ConsensusCompact | ConsensusDone):
                 raise ProtocolError(f"unexpected message kind {msg.KIND!r}")
             if msg.sender != ev.sender:
                 raise ProtocolError(f"sender id {msg.sender} does not match its key "
                                     f"({ev.sender})")
             if msg.run != self.config.run:
                 raise ProtocolError(f"message of run {msg.run!r}")
+            if isinstance(msg, ConsensusCompact):  # rebuilt even if late: a future base
+                msg = self._codec.incoming(msg)
         except ProtocolError as err:
             self._traffic_at(current).add_recv(ev.sender, len(ev.payload))
             self._reject(ev.sender, str(err))
@@ -329,7 +334,15 @@ class Agent:
             labels=ps.labels[:, :w], counts=ps.counts[:, :w],
             det_ids=sense.det_ids, det=sense.det, det_has_heading=sense.det_has_heading,
             frame_from=frm, frame_to=to, frame_T=Ts)
-        self._publish(CONSENSUS, encode(msg), tuple(step.neighbours), out)
+        if self.config.encoding == "compact":
+            t = sense.t
+            receivers = [j for j in step.neighbours
+                         if j not in self.left and self._done.get((t, j), step.iteration) >=
+                         step.iteration]
+            self._publish(CONSENSUS, encode(self._codec.outgoing(msg, ps, receivers)),
+                          tuple(step.neighbours), out)
+        else:
+            self._publish(CONSENSUS, encode(msg), tuple(step.neighbours), out)
 
     def _publish(self, channel: str, payload: bytes, to: tuple[int, ...],
                  out: list[Send]) -> None:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents import kernels
 from agents.particles import COUNT_MAX, ParticleSet, find_slots, mint_labels
 from agents.resampling import RESAMPLERS, effective_sample_size
 from agents.se2 import wrap_angle
@@ -38,6 +39,7 @@ class FilterParams:
     resample_ess: float
     resampler: Callable[[np.ndarray, np.random.Generator], np.ndarray]
     proposal: str = "fastslam1"  # or "fastslam2"
+    kernels: bool = kernels.AVAILABLE  # compiled loops where they apply (known, 1.0)
 
     @classmethod
     def from_config(cls, cfg: AgentConfig) -> FilterParams:
@@ -54,6 +56,7 @@ class FilterParams:
             known=cfg.association == "known",
             resample_ess=cfg.resample_ess,
             resampler=RESAMPLERS[cfg.resampler],
+            proposal=cfg.proposal,
         )
 
     @property
@@ -74,7 +77,8 @@ def predict(poses: np.ndarray, dts: np.ndarray, controls: np.ndarray, p: FilterP
     """
     if dts.shape[0] == 0:
         return poses
-    noise = rng.standard_normal((poses.shape[0], dts.shape[0], 2))
+    # float32 draws: twice as fast, and noise needs no more precision.
+    noise = rng.standard_normal((poses.shape[0], dts.shape[0], 2), dtype=np.float32)
     v = controls[None, :, 0] + p.sigma_v * noise[..., 0]  # (N, S)
     turn = controls[None, :, 1] + p.sigma_turn * noise[..., 1]
     return integrate(poses, v, turn, dts, p)[0]
@@ -495,8 +499,33 @@ def slam_step(ps: ParticleSet, dts: np.ndarray, controls: np.ndarray, obs: np.nd
     resample when the effective sample size is low."""
     if p.proposal == "fastslam2":
         stats = observe_fastslam2(ps, dts, controls, obs, obs_ids, p, rng, robot, t)
+    elif p.kernels and p.known:
+        return _compiled_known_step(ps, dts, controls, obs, obs_ids, p, rng)
     else:
         ps.poses = predict(ps.poses, dts, controls, p, rng)
         stats = observe(ps, obs, obs_ids, p, robot, t)
     resample_if_needed(ps, p, rng)
     return stats
+
+
+def _compiled_known_step(ps: ParticleSet, dts: np.ndarray, controls: np.ndarray,
+                         obs: np.ndarray, obs_ids: np.ndarray, p: FilterParams,
+                         rng: np.random.Generator) -> ObserveStats:
+    """FastSLAM 1.0 with known association through the compiled kernels, resampling
+    included: the same model, noise draws and result as ``predict``, ``observe`` and
+    ``resample_if_needed``."""
+    if dts.shape[0]:
+        noise = rng.standard_normal((ps.n, dts.shape[0], 2), dtype=np.float32)  # as predict
+        kernels.compiled().predict_kernel(ps.poses, dts, controls, noise, p.sigma_v, p.sigma_turn,
+                               p.wheelbase, p.motion_model == "bicycle")
+    ids = obs_ids.astype(np.int64)
+    missing, ess = kernels.compiled().update_known_kernel(
+        ps.poses, ps.means, ps.covs, ps.labels, ps.log_w, ps.capacity, obs, ids,
+        p.R[0, 0], p.R[0, 1], p.R[1, 1])
+    new_n, new_z = np.nonzero(missing)
+    if new_n.size:
+        means, covs = init_landmarks(ps.poses[new_n], obs[new_z], p.R)
+        ps.insert(new_n, means, covs, ids[new_z], 1)
+    if ess < p.resample_ess * ps.n:
+        ps.select(p.resampler(np.exp(ps.log_w), rng))
+    return ObserveStats(int(missing.size - new_n.size), int(new_n.size), 0)

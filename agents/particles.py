@@ -10,7 +10,7 @@ that particles which created a landmark from the same observation agree on its l
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -40,6 +40,8 @@ class ParticleSet:
     means : shape (N, C, 2);  covs : shape (N, C, 2, 2)
     labels : shape (N, C), int64, EMPTY where unused
     counts : shape (N, C), int16, existence evidence (observed minus missed)
+    origin : shape (N,), each particle's row at the last ``mark()`` (resampling moves
+        rows; the compact encoding sends deltas against a marked state)
     """
 
     log_w: np.ndarray
@@ -48,6 +50,15 @@ class ParticleSet:
     covs: np.ndarray
     labels: np.ndarray
     counts: np.ndarray
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+
+    def __post_init__(self) -> None:
+        if self.origin.shape[0] != self.log_w.shape[0]:
+            self.mark()
+
+    def mark(self) -> None:
+        """Remember the current rows: ``origin`` becomes the identity."""
+        self.origin = np.arange(self.log_w.shape[0])
 
     @classmethod
     def empty(cls, n: int, capacity: int = 32) -> ParticleSet:
@@ -93,7 +104,8 @@ class ParticleSet:
 
     def copy(self) -> ParticleSet:
         return ParticleSet(self.log_w.copy(), self.poses.copy(), self.means.copy(),
-                           self.covs.copy(), self.labels.copy(), self.counts.copy())
+                           self.covs.copy(), self.labels.copy(), self.counts.copy(),
+                           self.origin.copy())
 
     def select(self, idx: np.ndarray) -> None:
         """Replace the particles by copies of particles ``idx`` (resampling), equally weighted.
@@ -105,6 +117,7 @@ class ParticleSet:
         self.covs = self.covs[idx]
         self.labels = self.labels[idx]
         self.counts = self.counts[idx]
+        self.origin = self.origin[idx]
         self.log_w = np.full(idx.shape[0], -np.log(idx.shape[0]))
 
     def reserve(self, need: int) -> None:

@@ -93,15 +93,9 @@ class Recent:
 def fetch_config(bus: Bus, robot: int, timeout_s: float) -> AgentConfig:
     """Wait for the world of the bus's run, then fetch robot ``robot``'s configuration;
     ``SessionError`` if the world does not show up or answers with an error."""
-    bus.watch(WORLD)
-    until = time.monotonic() + timeout_s
-    while True:
-        ev = bus.next(max(until - time.monotonic(), 0.0))
-        if isinstance(ev, Presence) and ev.alive:
-            break
-        if ev is None:
-            raise SessionError(f"no world of run {bus.run!r} within {timeout_s:g} s "
-                               "(is it running, with the same --run?)")
+    if not bus.wait_for(WORLD, timeout_s):
+        raise SessionError(f"no world of run {bus.run!r} within {timeout_s:g} s "
+                           "(is it running, with the same --run?)")
     try:
         payload = bus.fetch(robot_world_key(bus.run, robot, CONFIG), timeout_s)
         config = decode(payload, expect=AgentConfig)

@@ -8,12 +8,13 @@ has been written.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
 import os
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -23,9 +24,11 @@ if TYPE_CHECKING:
     from rich.console import Console
     from rich.progress import Progress
 
+    from cslam.live import Dashboard
     from world.scenario import Scenario
 
 EXIT_USAGE = 2
+MAX_ROBOT_ID = 1 << 20  # as in the messages
 EXIT_INTERRUPTED = 130
 
 
@@ -244,6 +247,7 @@ def _print_summary(summary: dict[str, Any], out: Path) -> None:
 def cmd_run(args: argparse.Namespace) -> int:
     import uuid
 
+    from cslam.discovery import registered
     from cslam.launcher import plan, read_summary, run_children
     from protocol.bus import interrupt_on_signals
 
@@ -263,9 +267,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         world_options = [f"--scenario={resolved}"]
         if args.realtime:
             world_options += ["--realtime", f"--rate={args.rate:g}"]
+        live = args.dashboard and not args.quiet
         children = plan(scenario_robot_ids(scenario), world_options, run, out.absolute(),
-                        _deadline(args), args.zenoh_config, progress=not args.quiet)
-        failures, fatal = run_children(children)
+                        _deadline(args), args.zenoh_config,
+                        progress=not (args.quiet or live))
+        with registered(run, children.endpoint, out.absolute()):
+            if live:
+                with _run_dashboard(children.endpoint, run, args.zenoh_config,
+                                    scenario_robot_ids(scenario)) as dashboard:
+                    failures, fatal = run_children(children, dashboard)
+            else:
+                failures, fatal = run_children(children)
     for line in failures:
         print(f"cslam: warning: {line}", file=sys.stderr)
     summary = read_summary(out)
@@ -274,6 +286,60 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not args.quiet:
         _print_summary(summary, out)
     return 1 if fatal else 0
+
+
+@contextlib.contextmanager
+def _run_dashboard(endpoint: str, run: str, zenoh_config: Path | None,
+                   robot_ids: list[int]) -> Iterator[Dashboard]:
+    """The live dashboard of the run `cslam run` is starting: its session connects to
+    the world's endpoint as soon as the world listens there."""
+    from cslam.launcher import HOST
+    from cslam.live import Dashboard
+    from protocol.bus import Bus
+    from protocol.session import SessionError, build_config, connect_in_background
+
+    try:
+        config = build_config([endpoint], [f"tcp/{HOST}:0"], zenoh_config)
+        connect_in_background(config)
+        bus = Bus.open(config, run)
+    except SessionError as err:
+        raise UserError(f"dashboard: {err}") from None
+    with bus, Dashboard(bus, stdout_console(), robot_ids) as dashboard:
+        yield dashboard
+
+
+@_process_command
+def cmd_dashboard(args: argparse.Namespace) -> int:
+    from cslam.discovery import open_run
+    from cslam.live import Dashboard
+    from protocol.session import SessionError
+
+    with open_run(args.connect, args.run, args.listen, args.zenoh_config,
+                  args.connect_timeout) as bus, Dashboard(bus, stdout_console()) as dashboard:
+        until = time.monotonic() + args.connect_timeout
+        while not dashboard.feed.over:
+            if dashboard.feed.world is None and time.monotonic() > until:
+                raise SessionError(f"no world of run {bus.run} within "
+                                   f"{args.connect_timeout:g} s (has the run ended?)")
+            dashboard.watch(0.1)
+    return 0
+
+
+@_process_command
+def cmd_link(args: argparse.Namespace) -> int:
+    from cslam.control import control_message, send_control
+    from cslam.discovery import open_run
+
+    if args.other == args.robot:
+        raise UserError(f"a link joins two robots, got {args.robot} twice")
+    robots = [args.robot] if args.other is None else [args.robot, args.other]
+    duration = getattr(args, "duration", None) or 0.0  # restore has none
+    with open_run(args.connect, args.run, args.listen, args.zenoh_config,
+                  args.connect_timeout) as bus:
+        answer = send_control(bus, control_message(bus.run, args.action, robots, duration),
+                              args.connect_timeout)
+    print(f"run {bus.run}: {answer}")
+    return 0
 
 
 @_process_command
@@ -357,6 +423,10 @@ def add_runtime_commands(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--run", help="run id (default: a fresh one)")
     run.add_argument("--zenoh-config", metavar="FILE", type=Path,
                      help="a Zenoh JSON5 configuration file for every process")
+    run.add_argument("--dashboard", action=argparse.BooleanOptionalAction, default=True,
+                     help="show the live dashboard (plain progress lines when stdout is "
+                          "not a terminal); --no-dashboard shows a progress bar "
+                          "(default: on)")
     run.set_defaults(func=cmd_run)
 
     world = sub.add_parser("world", help="the world process: scenario, clock, sensors",
@@ -390,6 +460,72 @@ def add_runtime_commands(sub: argparse._SubParsersAction) -> None:
     record.set_defaults(func=cmd_record)
 
 
+def _positive_id(text: str) -> int:
+    """A robot id on the command line."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a robot id: {text!r}") from None
+    if not 1 <= value <= MAX_ROBOT_ID:
+        raise argparse.ArgumentTypeError(f"robot ids are 1 to {MAX_ROBOT_ID}, got {value}")
+    return value
+
+
+def _positive_seconds(text: str) -> float:
+    """A duration on the command line: seconds, more than 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected seconds > 0, got {text}")
+    return value
+
+
+def _add_finding_options(p: argparse.ArgumentParser) -> None:
+    """Options of a command that talks to a run: which one (by default, the run
+    started on this machine), logging and Zenoh."""
+    from protocol.session import add_config_arguments
+
+    p.add_argument("--run", help="run id (default: the run at --connect, or the run "
+                   "started on this machine)")
+    p.add_argument("--log-level", default="warning",
+                   choices=["debug", "info", "warning", "error"])
+    add_config_arguments(p)
+
+
+def add_watch_commands(sub: argparse._SubParsersAction) -> None:
+    """The subcommands that watch a run or change it: dashboard, drop, restore."""
+    finding = ("With no --connect, the run started on this machine by `cslam run`; "
+               "with --connect ENDPOINT, the run there (--run ID if there are several).")
+    dash = sub.add_parser("dashboard", help="the live dashboard of a run",
+                          description="Show the live dashboard of a run until it ends "
+                          "(plain progress lines when stdout is not a terminal). "
+                          + finding)
+    _add_finding_options(dash)
+    dash.set_defaults(func=cmd_dashboard)
+    for action, text in (("drop", "cut the radio link of two robots, or every link of "
+                                  "one robot"),
+                         ("restore", "give back a link cut by `cslam drop`")):
+        p = sub.add_parser(action, help=text, description=f"{text[0].upper()}{text[1:]}, "
+                           "from the world's next timestep; exits once the world has "
+                           "done it. " + finding)
+        p.add_argument("robot", type=_positive_id, metavar="A", help="a robot id")
+        p.add_argument("other", type=_positive_id, metavar="B", nargs="?",
+                       help="the robot at the link's other end (none: every link of A)")
+        if action == "drop":
+            p.add_argument("--for", dest="duration", type=_positive_seconds, metavar="S",
+                           help="seconds of simulated time (default: until restored)")
+        _add_finding_options(p)
+        p.set_defaults(func=cmd_link, action=action)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from cslam.bench import bench
+
+    return bench(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cslam", description="Distributed multi-robot FastSLAM with consensus.")
@@ -420,7 +556,16 @@ def build_parser() -> argparse.ArgumentParser:
     from cslam.report import add_report_parser
 
     add_report_parser(sub)
+    bench = sub.add_parser("bench", help="measure the filter, consensus and runtime",
+                           description="Measure what the filter, the consensus and the "
+                           "runtime cost (medians with min and max), write them as JSON "
+                           "and a PNG of the scaling curves.")
+    from cslam.bench import add_bench_arguments
+
+    add_bench_arguments(bench)
+    bench.set_defaults(func=cmd_bench)
     add_runtime_commands(sub)
+    add_watch_commands(sub)
     return parser
 
 

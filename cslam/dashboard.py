@@ -353,8 +353,9 @@ def event_text(event: Mapping[str, Any]) -> str:
         what = f"restore: {_link_name(robots)}" + (" reconnected" if len(robots) == 1
                                                     else " link back")
     elif kind == "rejected":
-        what = (f"robot {e.get('robot', '?')} rejected a message from {e.get('peer', '?')}: "
-                f"{e.get('reason', '')}")
+        who = (f"robot {e.get('robot', '?')}" if e.get("role") in (None, "agent")
+               else str(e["role"]))
+        what = f"{who} rejected a message from {e.get('peer', '?')}: {e.get('reason', '')}"
     elif kind in ("process_join", "process_leave"):
         who = e.get("role", "process") + ("" if e.get("role") == "world" else
                                           f" {e.get('id', '?')}")

@@ -11,6 +11,10 @@ Stopping: when the recorder or the world fails, or on Ctrl-C or SIGTERM, every c
 gets SIGINT (the recorder then writes the summary), and what is still there after
 ``STOP_GRACE_S`` is killed. An agent that dies does not stop the run: the world and
 the other agents go on without it.
+
+Watching: given a ``Watcher`` (the live dashboard), ``run_children`` lets it take the
+run's messages between its looks at the children, and shows it what the children
+write on stderr, line by line (so that their logs do not break a live view).
 """
 
 from __future__ import annotations
@@ -20,19 +24,22 @@ import ctypes
 import json
 import logging
 import os
+import queue
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, Protocol
 
 log = logging.getLogger("cslam.run")
 
 STOP_GRACE_S = 10.0  # how long children may take to leave once the world is done
+POLL_S = 0.05  # how often the children are looked at
 HOST = "127.0.0.1"
 _PR_SET_PDEATHSIG = 1
 
@@ -65,11 +72,13 @@ class Child:
 
 @dataclass(frozen=True)
 class Plan:
-    """What to start: the argument lists of each child's ``cslam`` subcommand."""
+    """What to start: the argument lists of each child's ``cslam`` subcommand, and
+    the endpoint the world listens on."""
 
     world: list[str]
     recorder: list[str]
     agents: dict[int, list[str]]
+    endpoint: str
 
 
 def plan(robot_ids: Sequence[int], world_options: list[str], run: str, out: Path,
@@ -88,14 +97,57 @@ def plan(robot_ids: Sequence[int], world_options: list[str], run: str, out: Path
         recorder=["record", *joiner, f"--out={out}", "--quiet",
                   "--progress" if progress else "--no-progress"],
         agents={k: ["agent", f"--id={k}", *joiner, f"--deadline={deadline_s:g}"]
-                for k in robot_ids})
+                for k in robot_ids},
+        endpoint=endpoint)
+
+
+class Watcher(Protocol):
+    """What watches a run while it goes on (the live dashboard)."""
+
+    def watch(self, timeout_s: float) -> None:
+        """Take the run's messages for ``timeout_s`` seconds."""
+
+    def print(self, line: str) -> None:
+        """Show a line a child wrote on stderr."""
+
+
+class Relay:
+    """The lines the children write on stderr, read by one thread per child and handed
+    to the main thread with ``drain``."""
+
+    def __init__(self) -> None:
+        self._lines: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self._threads: list[threading.Thread] = []
+
+    def follow(self, stream: IO[bytes]) -> None:
+        """Read ``stream`` to its end in a thread of its own."""
+        thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        thread.start()
+        self._threads.append(thread)
+
+    def _read(self, stream: IO[bytes]) -> None:
+        with stream:
+            for raw in stream:
+                self._lines.put(raw.decode(errors="replace").rstrip())
+
+    def drain(self, wait_s: float = 0.0) -> list[str]:
+        """The lines read so far; with ``wait_s``, after waiting that long at most for
+        every stream to end (the children have exited)."""
+        until = time.monotonic() + wait_s
+        for thread in self._threads:
+            thread.join(max(until - time.monotonic(), 0.0))
+        lines = []
+        while not self._lines.empty():
+            lines.append(self._lines.get())
+        return lines
 
 
 class Launch:
     """The children of one run; a context manager that leaves none behind."""
 
-    def __init__(self) -> None:
+    def __init__(self, relay: Relay | None = None) -> None:
         self.children: list[Child] = []
+        self.relay = relay
 
     def __enter__(self) -> Launch:
         return self
@@ -104,10 +156,14 @@ class Launch:
         self.stop()
 
     def start(self, name: str, argv: list[str]) -> Child:
-        """Start ``cslam <argv>`` as a child named ``name``."""
+        """Start ``cslam <argv>`` as a child named ``name`` (its stderr to the relay,
+        if there is one)."""
         proc = subprocess.Popen([sys.executable, "-m", "cslam", *argv],
                                 stdin=subprocess.DEVNULL, start_new_session=True,
+                                stderr=None if self.relay is None else subprocess.PIPE,
                                 preexec_fn=_end_with_parent)
+        if self.relay is not None and proc.stderr is not None:
+            self.relay.follow(proc.stderr)
         child = Child(name, proc)
         self.children.append(child)
         return child
@@ -145,37 +201,54 @@ def _describe(code: int) -> str:
     return f"signal {-code}" if code < 0 else f"code {code}"
 
 
-def run_children(children: Plan) -> tuple[list[str], bool]:
-    """Start the children and wait until the run is over; return the failures (one
-    line each) and whether one was fatal (the world's or the recorder's). On Ctrl-C or
-    SIGTERM, stops them and raises ``KeyboardInterrupt``."""
+def run_children(children: Plan, watcher: Watcher | None = None) -> tuple[list[str], bool]:
+    """Start the children and wait until the run is over, letting ``watcher`` (if any)
+    watch it; return the failures (one line each) and whether one was fatal (the
+    world's or the recorder's). On Ctrl-C or SIGTERM, stops them and raises
+    ``KeyboardInterrupt``."""
+    relay = Relay() if watcher is not None else None
+    try:
+        with Launch(relay) as launch:
+            failures, fatal = _supervise(launch, children, watcher)
+            launch.stop(patience_s=STOP_GRACE_S)
+    finally:
+        if watcher is not None and relay is not None:
+            for line in relay.drain(wait_s=1.0):
+                watcher.print(line)
+    return failures, fatal
+
+
+def _supervise(launch: Launch, children: Plan, watcher: Watcher | None
+               ) -> tuple[list[str], bool]:
+    """Start the children and look at them until the recorder has exited (or not
+    after the world by ``STOP_GRACE_S``)."""
     failures: list[str] = []
     fatal = False
-    with Launch() as launch:
-        world = launch.start("the world", children.world)
-        recorder = launch.start("the recorder", children.recorder)
-        watched = [world] + [launch.start(f"agent {k}", argv)
-                             for k, argv in children.agents.items()]
-        world_done: float | None = None
-        while recorder.proc.poll() is None:
-            for c in [c for c in watched if c.proc.poll() is not None]:
-                watched.remove(c)
-                if c.proc.returncode != 0:
-                    failures.append(f"{c.name} exited with {_describe(c.proc.returncode)}")
-                    fatal = fatal or c is world
-            if world.proc.poll() is not None:
-                world_done = world_done or time.monotonic()
-                if time.monotonic() > world_done + STOP_GRACE_S:
-                    failures.append("the recorder did not finish after the world left")
-                    fatal = True
-                    break
-            time.sleep(0.05)
-        else:
-            if recorder.proc.returncode != 0:
-                failures.append(f"the recorder exited with "
-                                f"{_describe(recorder.proc.returncode)}")
-                fatal = True
-        launch.stop(patience_s=STOP_GRACE_S)
+    world = launch.start("the world", children.world)
+    recorder = launch.start("the recorder", children.recorder)
+    watched = [world] + [launch.start(f"agent {k}", argv)
+                         for k, argv in children.agents.items()]
+    world_done: float | None = None
+    while recorder.proc.poll() is None:
+        for c in [c for c in watched if c.proc.poll() is not None]:
+            watched.remove(c)
+            if c.proc.returncode != 0:
+                failures.append(f"{c.name} exited with {_describe(c.proc.returncode)}")
+                fatal = fatal or c is world
+        if world.proc.poll() is not None:
+            world_done = world_done or time.monotonic()
+            if time.monotonic() > world_done + STOP_GRACE_S:
+                failures.append("the recorder did not finish after the world left")
+                return failures, True
+        if watcher is None or launch.relay is None:
+            time.sleep(POLL_S)
+            continue
+        watcher.watch(POLL_S)
+        for line in launch.relay.drain():
+            watcher.print(line)
+    if recorder.proc.returncode != 0:
+        failures.append(f"the recorder exited with {_describe(recorder.proc.returncode)}")
+        fatal = True
     return failures, fatal
 
 

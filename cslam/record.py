@@ -2,7 +2,11 @@
 
 It subscribes to the ground truth, every agent's reports and every process's traffic,
 fetches the run's ``WorldInfo`` when the world appears, and writes the results folder.
-Processes joining and leaving go to events.jsonl (``process_join``/``process_leave``).
+Processes joining and leaving go to events.jsonl (``process_join``/``process_leave``),
+as do the world's events (link drops and restores, messages it rejected).
+For live views (`cslam dashboard`) it publishes what it writes: every line of
+events.jsonl on ``recorder/events`` as it is written, and the evaluated errors and
+coverage of the metrics rows on ``recorder/metrics``, every ``METRICS_EVERY_S``.
 Ctrl-C and SIGTERM stop it between two messages, never in the middle of a row.
 It stops when the world's token vanishes (the world leaves after the final
 timestep's reports, or died), once the world and every agent that was still there
@@ -18,28 +22,34 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
-from cslam.recorder import Recorder
-from protocol import GroundTruth, ProcessStats, ProtocolError, Report, WorldInfo, decode
+from cslam.recorder import Recorder, Row
+from protocol import GroundTruth, ProcessStats, ProtocolError, Report, WorldInfo, decode, encode
 from protocol.accounting import ANY, Ledger
 from protocol.bus import Bus, Incoming, Presence, decode_incoming, signals_as_flag
 from protocol.keys import (
     AGENT,
+    EVENTS,
     INFO,
+    METRICS,
     RECORDER,
     REPORT,
     STATS,
     TRUTH,
     WORLD,
     agent_key,
+    recorder_key,
     world_key,
 )
+from protocol.messages import Metrics, RunEvent
 from protocol.session import SessionError
 
 log = logging.getLogger("cslam.record")
 
 STATS_GRACE_S = 3.0
+METRICS_EVERY_S = 0.25  # how often the rows written are published, at most
 
 
 class RecordProcess:
@@ -65,6 +75,8 @@ class RecordProcess:
         self._started: float | None = None
         self._steps = 0
         self._newest = -1
+        self._rows: list[Row] = []  # written since the last Metrics published
+        self._rows_due = 0.0  # when they may be published
 
     def run(self) -> dict[str, Any] | None:
         """Record until the world has left; return the summary (None if nothing could
@@ -72,7 +84,8 @@ class RecordProcess:
         run = self.run_id
         for key, channel in ((world_key(run, TRUTH), TRUTH),
                              (agent_key(run, "*", REPORT), REPORT),
-                             (world_key(run, STATS), STATS), (agent_key(run, "*", STATS), STATS)):
+                             (world_key(run, STATS), STATS), (agent_key(run, "*", STATS), STATS),
+                             (world_key(run, EVENTS), EVENTS)):
             self.bus.subscribe(key, channel)
         self.bus.watch(WORLD)
         self.bus.watch(AGENT)
@@ -89,7 +102,10 @@ class RecordProcess:
                         self._on_presence(ev)
                     elif isinstance(ev, Incoming):
                         self._on_incoming(ev)
+                    if time.monotonic() >= self._rows_due:
+                        self._publish_rows()
             finally:
+                self._publish_rows()  # (it never raises: recording comes first)
                 summary = self._close()
             if stopped():
                 raise KeyboardInterrupt  # after the summary is written
@@ -149,7 +165,8 @@ class RecordProcess:
 
     def _make_recorder(self, out: Path) -> Recorder:
         self.out_dir = out
-        self.recorder = recorder = Recorder(out)
+        self.recorder = recorder = Recorder(out, on_event=self._publish_event,
+                                            on_row=self._rows.append)
         for call in self._early:
             call(recorder)
         self._early.clear()
@@ -157,7 +174,8 @@ class RecordProcess:
 
     def _on_incoming(self, ev: Incoming) -> None:
         sender, channel = ev.key.robot, ev.channel
-        expect = {TRUTH: GroundTruth, REPORT: Report, STATS: ProcessStats}[channel]
+        expect = {TRUTH: GroundTruth, REPORT: Report, STATS: ProcessStats,
+                  EVENTS: RunEvent}[channel]
         self.ledger.received(ANY if channel == TRUTH else sender, channel, len(ev.payload))
         try:
             msg = decode_incoming(ev, expect, self.run_id)
@@ -171,7 +189,11 @@ class RecordProcess:
             return
         if isinstance(msg, GroundTruth) and self._started is None:
             self._started = time.monotonic()
-        if isinstance(msg, ProcessStats):
+        if isinstance(msg, RunEvent):
+            event = msg.event()
+            kind, when, t = event.pop("kind"), event.pop("time", None), event.pop("timestep", None)
+            self._later(lambda r: r.event(kind, time=when, timestep=t, **event))
+        elif isinstance(msg, ProcessStats):
             self._stats_in.add((msg.role, msg.sender))
             self._later(lambda r: r.on_stats(msg))
         elif isinstance(msg, GroundTruth):
@@ -179,6 +201,41 @@ class RecordProcess:
         else:
             self._later(lambda r: r.on_report(msg))
             self._progress(msg.t)
+
+    # --- what the recorder publishes ----------------------------------------------------
+
+    def _publish_event(self, line: str) -> None:
+        """Publish a line just written to events.jsonl."""
+        try:
+            payload = encode(RunEvent(run=self.run_id, sender=0, record=line))
+        except ProtocolError as err:  # e.g. too long: it is in events.jsonl all the same
+            log.warning("event not published: %s", err)
+            return
+        self._publish(EVENTS, RunEvent.KIND, payload)
+
+    def _publish_rows(self) -> None:
+        """Publish the errors and coverage of the metrics rows written since last time."""
+        self._rows_due = time.monotonic() + METRICS_EVERY_S
+        if not self._rows:
+            return
+        rows = self._rows.copy()
+        self._rows.clear()  # the recorder appends to this list
+        msg = Metrics(run=self.run_id, sender=0,
+                      timesteps=np.array([r.timestep for r in rows], np.int32),
+                      robots=np.array([r.robot for r in rows], np.int32),
+                      map_error=np.array([r.map_error for r in rows], float),
+                      pose_error=np.array([r.pose_error for r in rows], float),
+                      coverage=np.array([r.coverage for r in rows], np.int32))
+        self._publish(METRICS, METRICS, encode(msg))
+
+    def _publish(self, channel: str, kind: str, payload: bytes) -> None:
+        """Publish for live views; a failure is logged, never in the way of recording."""
+        try:
+            self.bus.put(recorder_key(self.run_id, channel), payload)
+        except SessionError as err:
+            log.warning("%s", err)
+            return
+        self.ledger.sent([ANY], kind, len(payload))
 
     def _progress(self, t: int) -> None:
         if self._on_progress is not None and t > self._newest:

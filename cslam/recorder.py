@@ -26,6 +26,7 @@ import json
 import math
 import statistics
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import Any, NamedTuple, Self, TextIO
@@ -45,7 +46,7 @@ from protocol.accounting import traffic_table
 from protocol.messages import GroundTruth, ProcessStats, Report, WorldInfo
 
 
-class _Row(NamedTuple):
+class Row(NamedTuple):
     """One line of metrics.csv; the field order is the column order."""
 
     timestep: int
@@ -69,7 +70,7 @@ class _Row(NamedTuple):
     frame: int
 
 
-METRICS_COLUMNS: tuple[str, ...] = _Row._fields
+METRICS_COLUMNS: tuple[str, ...] = Row._fields
 """Header of metrics.csv: DESIGN.md's 17 columns, then ``spurious`` and ``frame``."""
 
 MAP_COLUMNS = ("x", "y", "sxx", "sxy", "syy")
@@ -120,15 +121,19 @@ class Recorder:
     """Writes one run's results folder from its WorldInfo, GroundTruth and Reports.
 
     Feed it with ``on_world``, ``on_truth`` and ``on_report`` in any order, add events
-    with ``event``, finish with ``close`` (also on leaving a ``with`` block). Repeated
+    with ``event``, finish with ``close`` (also on leaving a ``with`` block).
+    ``on_event`` hears of every line written to events.jsonl (its JSON text) and
+    ``on_row`` of every metrics row, as they are written. Repeated
     messages (a second WorldInfo, a second truth or report for the same timestep) are
     ignored; a report from or in the frame of a robot the world does not know is counted
     (``unknown_reports``) and logged as an ``unknown_robot`` event. Calls after ``close``
     are ignored.
     """
 
-    def __init__(self, out_dir: Path) -> None:
+    def __init__(self, out_dir: Path, on_event: Callable[[str], None] | None = None,
+                 on_row: Callable[[Row], None] | None = None) -> None:
         self.out_dir = Path(out_dir)
+        self._on_event, self._on_row = on_event, on_row
         (self.out_dir / "trajectories").mkdir(parents=True, exist_ok=True)
         (self.out_dir / "maps").mkdir(exist_ok=True)
         self._metrics = (self.out_dir / "metrics.csv").open("w", newline="")
@@ -147,7 +152,7 @@ class Recorder:
         self._pending: dict[int, dict[int, Report]] = {}  # t -> sender -> report
         self._written: set[tuple[int, int]] = set()  # (robot, t) with a row
         self._rows_at: Counter[int] = Counter()  # rows written per timestep
-        self._rows: dict[int, list[_Row]] = {}  # per robot, in writing order
+        self._rows: dict[int, list[Row]] = {}  # per robot, in writing order
         self._final: dict[int, tuple[int, np.ndarray, Report]] = {}  # robot -> t, start, rep
         self._links: set[tuple[int, int]] = set()  # radio links at the latest truth
         self._clock: tuple[int, float] | None = None  # latest truth (timestep, time)
@@ -263,8 +268,11 @@ class Recorder:
     def _write_event(self, kind: str, time: float | None, timestep: int | None,
                      **fields: Any) -> None:
         record = {"time": time, "timestep": timestep, "kind": kind, **fields}
-        self._events.write(json.dumps(record, default=_plain) + "\n")
+        line = json.dumps(record, default=_plain)
+        self._events.write(line + "\n")
         self._events.flush()
+        if self._on_event is not None:
+            self._on_event(line)
 
     def _rejected(self, texts: tuple[str, ...], time: float | None, timestep: int | None,
                   **who: Any) -> None:
@@ -308,7 +316,7 @@ class Recorder:
         pose = se2_to_world(start, rep.pose)
         mm = map_metrics(points_to_world(start, rep.map_means), info.landmarks,
                          info.match_gate)
-        row = _Row(
+        row = Row(
             timestep=t, time=gt.time, robot=k, method=info.method, mode=rep.mode,
             neighbours=";".join(str(int(j)) for j in rep.nbr_ids),
             map_error=mm.mean_error, map_rmse=mm.rmse,
@@ -319,6 +327,8 @@ class Recorder:
             msgs_recv=rep.msgs_recv, spurious=mm.spurious, frame=rep.frame)
         self._csv.writerow([_cell(v) for v in row])
         self._metrics.flush()
+        if self._on_row is not None:
+            self._on_row(row)
 
         est_f, gt_f = self._tum_files(k)
         if gt.time < self._tum_last.get(k, -math.inf):

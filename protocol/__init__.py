@@ -5,6 +5,7 @@ from protocol.errors import ProtocolError
 from protocol.messages import (
     WORLD_ID,
     AgentConfig,
+    ConsensusCompact,
     ConsensusDone,
     ConsensusMsg,
     GroundTruth,
@@ -19,6 +20,7 @@ __all__ = [
     "MAX_PAYLOAD_BYTES",
     "WORLD_ID",
     "AgentConfig",
+    "ConsensusCompact",
     "ConsensusDone",
     "ConsensusMsg",
     "GroundTruth",

@@ -16,6 +16,7 @@ import contextlib
 import logging
 import queue
 import signal
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import FrameType, TracebackType
@@ -49,7 +50,28 @@ class Presence:
     alive: bool
 
 
-BusEvent = Incoming | Presence
+@dataclass(frozen=True, slots=True)
+class Request:
+    """A query that came with a payload, tagged ``channel``; the worker thread answers
+    it once, with ``reply`` or ``refuse``, when it has handled it."""
+
+    channel: str
+    key: Key
+    payload: bytes
+    query: zenoh.Query
+
+    def reply(self, text: str) -> None:
+        """Answer with ``text`` and end the query."""
+        self.query.reply(self.query.key_expr, text.encode())
+        self.query.drop()
+
+    def refuse(self, reason: str) -> None:
+        """Answer with an error ``reason`` and end the query."""
+        self.query.reply_err(reason)
+        self.query.drop()
+
+
+BusEvent = Incoming | Presence | Request
 
 
 def interrupt_on_signals() -> None:
@@ -155,6 +177,33 @@ class Bus:
         self._entities.append(self.session.liveliness().declare_subscriber(
             alive_key(self.run, role, "*"), _direct(on_token), history=True))
 
+    def wait_for(self, role: str, timeout_s: float) -> bool:
+        """Watch ``role`` and wait at most ``timeout_s`` until a process of it is alive;
+        return whether one is. Events before it are dropped: call this before
+        subscribing to anything."""
+        self.watch(role)
+        until = time.monotonic() + timeout_s
+        while (left := until - time.monotonic()) > 0:
+            ev = self.next(left)
+            if isinstance(ev, Presence) and ev.role == role and ev.alive:
+                return True
+        return False
+
+    def take_requests(self, key: str, channel: str) -> None:
+        """Serve queries of ``key`` from the worker thread: each arrives as a
+        ``Request(channel, ...)`` to be answered with its ``reply`` or ``refuse``."""
+        def on_query(q: zenoh.Query) -> None:
+            try:
+                key = parse_key(str(q.key_expr))
+            except ValueError as err:
+                q.reply_err(str(err))
+                q.drop()
+                return
+            payload = b"" if q.payload is None else q.payload.to_bytes()
+            self._events.put(Request(channel, key, payload, q))
+
+        self._entities.append(self.session.declare_queryable(key, _direct(on_query)))
+
     def query(self, key: str, channel: str, parameters: dict[str, str],
               timeout_s: float = 10.0) -> None:
         """Ask the queryables of ``key``; their replies arrive as ``Incoming(channel,
@@ -172,10 +221,10 @@ class Bus:
                          _direct(on_reply), timeout=timeout_s,
                          consolidation=zenoh.ConsolidationMode.NONE)  # every reply
 
-    def fetch(self, key: str, timeout_s: float) -> bytes:
-        """The first reply to a query of ``key``, waiting at most ``timeout_s``; raise
-        ``SessionError`` on an error reply or when none comes."""
-        for reply in self.session.get(key, timeout=timeout_s):
+    def fetch(self, key: str, timeout_s: float, payload: bytes | None = None) -> bytes:
+        """The first reply to a query of ``key`` (with ``payload``, if any), waiting at
+        most ``timeout_s``; raise ``SessionError`` on an error reply or when none comes."""
+        for reply in self.session.get(key, timeout=timeout_s, payload=payload):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
             if reply.err is not None:
@@ -221,7 +270,7 @@ class Bus:
             raise SessionError(f"cannot publish on {key}: {zenoh_reason(err)}") from None
 
 
-def decode_incoming(ev: Incoming, expect: type, run: str) -> Any:
+def decode_incoming(ev: Incoming | Request, expect: type, run: str) -> Any:
     """Decode and validate ``ev`` as a message of type ``expect`` of run ``run`` whose
     sender id is the robot id of its key; raise ``ProtocolError`` otherwise."""
     msg = decode(ev.payload, expect=expect)

@@ -8,8 +8,10 @@ blocks; reported maps carry the three unique entries ``sxx, sxy, syy``.
 
 from __future__ import annotations
 
+import json
+import math
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -22,6 +24,8 @@ ASSOCIATIONS = ("known", "unknown")
 MOTION_MODELS = ("bicycle", "unicycle")
 RESAMPLERS = ("systematic", "stratified")
 MODES = ("single", "multi")
+PROPOSALS = ("fastslam1", "fastslam2")
+ENCODINGS = ("full", "compact")
 ROLES = ("world", "agent", "recorder")
 
 F64 = ("<f8",)
@@ -71,6 +75,8 @@ class AgentConfig:
     gate_known: float = scalar(float, low=0.0)  # chi-square, 2 dof: associate below this
     gate_new: float = scalar(float, low=0.0)  # chi-square, 2 dof: new landmark above this
     map_gate: float = scalar(float, low=0.0)  # chi-square, 2 dof: global data association
+    proposal: str = scalar(str, choices=PROPOSALS, default="fastslam1")
+    encoding: str = scalar(str, choices=ENCODINGS, default="full")  # of consensus messages
 
     def __post_init__(self) -> None:
         validate(self)
@@ -157,6 +163,74 @@ class ConsensusMsg:
         _sym_pd("covs", c[:, 0, 0], c[:, 0, 1], c[:, 1, 1])
         if (self.labels < -1).any():
             raise ProtocolError("field 'labels': labels are -1 or non-negative")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class ConsensusCompact:
+    """A consensus state in the compact encoding: float32 landmarks with the three
+    unique covariance entries, labels through a table, and, against a base (an earlier
+    message of the sender's that every receiver holds, ``base_t``/``base_iteration``;
+    -1: none, a full set), only the landmarks that changed.
+
+    Particle i descends from row ``ancestry[i]`` of the base (resampling moves rows).
+    Entries are sorted by particle, ``ent_rows[i]`` of them for particle i: landmark
+    ``label_table[ent_label]`` now has these values (added if the row lacks it);
+    likewise ``rem_rows``/``rem_label`` list landmarks to drop from the base rows.
+    ``acks`` say which of the neighbours' messages this sender holds as bases: robot
+    ``acks_from[k]``'s message of (``acks_t[k]``, ``acks_it[k]``).
+    """
+
+    KIND: ClassVar[str] = "compact"
+    run: str = scalar(str)
+    sender: int = scalar(int, low=1, high=1 << 20)
+    t: int = scalar(int, low=0)
+    iteration: int = scalar(int, low=1, high=1000)
+    frame: int = scalar(int, low=1, high=1 << 20)
+    degree: int = scalar(int, low=0, high=1 << 20)
+    change: float = scalar(float, low=-1.0)
+    base_t: int = scalar(int, low=-1)
+    base_iteration: int = scalar(int, low=-1, high=1000)
+    log_w: np.ndarray = array(*F64, shape=("N",))
+    poses: np.ndarray = array(*F64, shape=("N", 3))
+    ancestry: np.ndarray = array(*I32, shape=("N",))
+    label_table: np.ndarray = array(*I64, shape=("U",))
+    ent_rows: np.ndarray = array(*I32, shape=("N",))
+    ent_label: np.ndarray = array("<i2", *I32, shape=("E",))
+    ent_means: np.ndarray = array("<f4", shape=("E", 2))
+    ent_covs: np.ndarray = array("<f4", shape=("E", 3))  # sxx, sxy, syy
+    ent_counts: np.ndarray = array("|u1", shape=("E",))
+    rem_rows: np.ndarray = array(*I32, shape=("N",))
+    rem_label: np.ndarray = array("<i2", *I32, shape=("R",))
+    det_ids: np.ndarray = array(*I32, shape=("D",))
+    det: np.ndarray = array(*F64, shape=("D", 3))
+    det_has_heading: np.ndarray = array("|b1", shape=("D",))
+    frame_from: np.ndarray = array(*I32, shape=("F",))
+    frame_to: np.ndarray = array(*I32, shape=("F",))
+    frame_T: np.ndarray = array(*F64, shape=("F", 3))
+    acks_from: np.ndarray = array(*I32, shape=("A",))
+    acks_t: np.ndarray = array(*I32, shape=("A",))
+    acks_it: np.ndarray = array(*I32, shape=("A",))
+
+    def __post_init__(self) -> None:
+        dims = validate(self)
+        n, u = dims["N"], dims["U"]
+        if n == 0:
+            raise ProtocolError("field 'log_w': empty particle set")
+        if (self.base_t < 0) != (self.base_iteration < 0):
+            raise ProtocolError("field 'base_t': a base needs both timestep and iteration")
+        for name, rows, total in (("ent_rows", self.ent_rows, dims["E"]),
+                                  ("rem_rows", self.rem_rows, dims["R"])):
+            if (rows < 0).any() or int(rows.sum()) != total:
+                raise ProtocolError(f"field {name!r}: row counts do not add up")
+        for name, idx in (("ent_label", self.ent_label), ("rem_label", self.rem_label)):
+            if idx.size and (idx.min() < 0 or idx.max() >= u):
+                raise ProtocolError(f"field {name!r}: index outside the label table")
+        if (self.label_table < 0).any():
+            raise ProtocolError("field 'label_table': labels are non-negative")
+        if self.base_t < 0 and (self.rem_label.size or (self.ancestry != np.arange(n)).any()):
+            raise ProtocolError("field 'base_t': a full set has no ancestry or removals")
+        c = self.ent_covs.astype(np.float64)
+        _sym_pd("ent_covs", c[:, 0], c[:, 1], c[:, 2])
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -295,10 +369,108 @@ class ProcessStats:
             raise ProtocolError("field 'counts': counts and peers must not be negative")
 
 
+LINK_ACTIONS = ("drop", "restore")
+_MAX_EVENT_CHARS = 1 << 16
+
+
+def _link_robots(name: str, robots: object) -> None:
+    """Reject anything but one robot id (a robot's every link) or two distinct ones."""
+    if (not isinstance(robots, list) or len(robots) not in (1, 2)
+            or not all(isinstance(k, int) and not isinstance(k, bool) and k > 0
+                       for k in robots) or len(set(robots)) != len(robots)):
+        raise ProtocolError(f"field {name!r}: expected one robot id or two different ones, "
+                            f"got {robots!r}")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Control:
+    """A request to the world to cut (``drop``) or give back (``restore``) radio links:
+    the link of two robots, or with one id every link of that robot. A drop lasts
+    ``duration`` seconds of simulated time from the timestep it applies at (0: until
+    restored); a restore has none. The sender is the asking process (its id is that of
+    its control key, e.g. its process id)."""
+
+    KIND: ClassVar[str] = "control"
+    run: str = scalar(str)
+    sender: int = scalar(int, low=1, high=(1 << 31) - 1)
+    action: str = scalar(str, choices=LINK_ACTIONS)
+    robots: np.ndarray = array(*I32, shape=("R",))
+    duration: float = scalar(float, low=0.0)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        _link_robots("robots", self.robots.tolist())
+        if self.action == "restore" and self.duration:
+            raise ProtocolError("field 'duration': a restore has no duration")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class RunEvent:
+    """One event of a run as a line of events.jsonl: a JSON object with ``kind``,
+    ``time`` (s, or null), ``timestep`` (or null) and the event's own fields; ``drop``
+    and ``restore`` name ``robots`` (one id: every link of that robot, or two). The
+    world sends its drops, restores and rejections; the recorder every line it writes."""
+
+    KIND: ClassVar[str] = "event"
+    run: str = scalar(str)
+    sender: int = scalar(int, low=0, high=0)
+    record: str = scalar(str)
+
+    def __post_init__(self) -> None:
+        validate(self)
+        if len(self.record) > _MAX_EVENT_CHARS:
+            raise ProtocolError(f"field 'record': longer than {_MAX_EVENT_CHARS} characters")
+        try:
+            event = json.loads(self.record)
+        except ValueError:
+            raise ProtocolError("field 'record': not JSON") from None
+        if not isinstance(event, dict) or not isinstance(event.get("kind"), str):
+            raise ProtocolError("field 'record': expected a JSON object with a 'kind'")
+        time, timestep = event.get("time"), event.get("timestep")
+        if not (time is None or (isinstance(time, int | float) and not isinstance(time, bool)
+                                 and math.isfinite(time))):
+            raise ProtocolError(f"field 'record': time {time!r} is not a number")
+        if not (timestep is None or (isinstance(timestep, int)
+                                     and not isinstance(timestep, bool))):
+            raise ProtocolError(f"field 'record': timestep {timestep!r} is not an integer")
+        if event["kind"] in LINK_ACTIONS:
+            _link_robots("record", event.get("robots"))
+
+    def event(self) -> dict[str, Any]:
+        """The event as a dict."""
+        return json.loads(self.record)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Metrics:
+    """The recorder's evaluation of rows of metrics.csv: robot ``robots[i]`` at timestep
+    ``timesteps[i]`` has map error ``map_error[i]`` and position error ``pose_error[i]``
+    (m; NaN where not known: no landmark matched, no true pose) and ``coverage[i]``
+    matched landmarks."""
+
+    KIND: ClassVar[str] = "metrics"
+    run: str = scalar(str)
+    sender: int = scalar(int, low=0, high=0)
+    timesteps: np.ndarray = array(*I32, shape=("R",))
+    robots: np.ndarray = array(*I32, shape=("R",))
+    map_error: np.ndarray = array(*F64, shape=("R",), finite=False)
+    pose_error: np.ndarray = array(*F64, shape=("R",), finite=False)
+    coverage: np.ndarray = array(*I32, shape=("R",))
+
+    def __post_init__(self) -> None:
+        validate(self)
+        for name in ("map_error", "pose_error"):
+            v = getattr(self, name)
+            if np.isinf(v).any() or (v < 0).any():
+                raise ProtocolError(f"field {name!r}: errors are >= 0, or NaN if unknown")
+        if (self.timesteps < 0).any() or (self.robots < 1).any() or (self.coverage < 0).any():
+            raise ProtocolError("field 'coverage': timesteps, robots and counts are >= 0")
+
+
 MESSAGE_TYPES: dict[str, type] = {
     cls.KIND: cls
-    for cls in (AgentConfig, SensorData, ConsensusMsg, ConsensusDone, Report, GroundTruth,
-                WorldInfo, ProcessStats)
+    for cls in (AgentConfig, SensorData, ConsensusMsg, ConsensusCompact, ConsensusDone,
+                Report, GroundTruth, WorldInfo, ProcessStats, Control, RunEvent, Metrics)
 }
-Message = (AgentConfig | SensorData | ConsensusMsg | ConsensusDone | Report | GroundTruth
-           | WorldInfo | ProcessStats)
+Message = (AgentConfig | SensorData | ConsensusMsg | ConsensusCompact | ConsensusDone
+           | Report | GroundTruth | WorldInfo | ProcessStats | Control | RunEvent | Metrics)

@@ -98,6 +98,18 @@ def build_config(connect: list[str], listen: list[str], file: Path | None = None
     return config
 
 
+def connect_in_background(config: zenoh.Config, period_s: float = 0.1) -> None:
+    """Let ``open_session`` return while the ``connect`` endpoints do not answer yet
+    (for a process started before the one it connects to): they are tried again every
+    ``period_s`` seconds until they do. Nor does it wait to scout for peers first."""
+    period_ms = max(1, round(period_s * 1000))
+    if _unset(config, "scouting/delay"):
+        _insert(config, "scouting/delay", 0)
+    _insert(config, "connect/exit_on_failure", False)
+    _insert(config, "connect/retry", {"period_init_ms": period_ms, "period_max_ms": period_ms,
+                                      "period_increase_factor": 1.0})
+
+
 def open_session(config: zenoh.Config) -> zenoh.Session:
     """Open a session; raise ``SessionError`` if an endpoint cannot be reached or used."""
     try:

@@ -35,12 +35,13 @@ SIX: list[Robot] = [  # two triangles of neighbours that pass each other
 
 
 def write_scenario(path: Path, robots: list[Robot], steps: int = 30, seed: int = 5,
-                   particles: int = 15, method: str = "posterior") -> Path:
+                   particles: int = 15, method: str = "posterior",
+                   encoding: str = "full") -> Path:
     """A scenario in a 60 m x 60 m world with 30 landmarks drawn from the seed."""
     lines = [f'name = "{path.stem}"', f"seed = {seed}", f"steps = {steps}", "",
              "[world]", "size = [60.0, 60.0]", "landmark_count = 30", "",
              "[filter]", f"particles = {particles}", "",
-             "[consensus]", f'method = "{method}"', ""]
+             "[consensus]", f'method = "{method}"', f'encoding = "{encoding}"', ""]
     for rid, start, waypoints in robots:
         lines += ["[[robots]]", f"id = {rid}", f"start = {list(start)}",
                   f"waypoints = {[list(w) for w in waypoints]}", ""]

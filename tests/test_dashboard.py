@@ -172,6 +172,11 @@ def test_sparkline_scales_clips_and_leaves_gaps() -> None:
     ({"timestep": None, "time": None, "kind": "process_join", "role": "agent", "id": 2},
      "agent 2 joined"),
     ({"timestep": 1, "time": 0.2, "kind": "duplicate", "robot": 4}, "duplicate robot=4"),
+    ({"timestep": 4, "time": 0.8, "kind": "rejected", "robot": 2, "peer": 3, "reason": "x"},
+     "robot 2 rejected a message from 3: x"),
+    ({"timestep": 4, "time": 0.8, "kind": "rejected", "role": "world", "robot": 0,
+      "peer": 812, "reason": "control: no robot 9"},
+     "world rejected a message from 812: control: no robot 9"),
 ])
 def test_event_lines(event: dict, text: str) -> None:
     assert event_text(event).endswith(text)

@@ -272,3 +272,32 @@ def test_fastslam2_beats_fastslam1_where_the_sensor_outclasses_the_odometry() ->
     one = np.mean([_slam_errors("fastslam1", s) for s in (1, 2, 3)])
     two = np.mean([_slam_errors("fastslam2", s) for s in (1, 2, 3)])
     assert two < 0.05 and two < 0.5 * one
+
+
+@pytest.mark.parametrize("model", ["bicycle", "unicycle"])
+def test_compiled_kernels_give_the_numpy_reference_results(model: str) -> None:
+    """The compiled known-association timestep (numba) against the numpy functions over a
+    run with new landmarks and resampling: the same up to rounding."""
+    from agents import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    sc = parse_scenario(scenario_text(robots=1, steps=60, method="single",
+                                      association="known"), "k.toml")
+    world = World(sc, "t")
+    cfg = replace(world.agent_config(1), motion_model=model, particles=40)
+    compiled = FilterParams.from_config(cfg)
+    assert compiled.kernels
+    numpy_only = replace(compiled, kernels=False)
+    a, b = ParticleSet.empty(40), ParticleSet.empty(40)
+    ra, rb = np.random.default_rng(3), np.random.default_rng(3)
+    while (ws := world.step()) is not None:
+        m = ws.sensor[1]
+        slam_step(a, m.dts, m.controls, m.obs, m.obs_ids, compiled, ra, 1, m.t)
+        slam_step(b, m.dts, m.controls, m.obs, m.obs_ids, numpy_only, rb, 1, m.t)
+        np.testing.assert_array_equal(a.labels, b.labels)
+        # Rounding differs (a loop against cumulative sums), nothing else.
+        np.testing.assert_allclose(a.log_w, b.log_w, atol=1e-6)
+        np.testing.assert_allclose(a.poses, b.poses, atol=1e-6)
+        np.testing.assert_allclose(a.means, b.means, atol=1e-6)
+        np.testing.assert_allclose(a.covs, b.covs, atol=1e-6)

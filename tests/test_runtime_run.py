@@ -27,7 +27,10 @@ from tests.runtime_support import (
 )
 from world.scenario import load_scenario
 
-SCENARIOS: dict[str, list[Robot]] = {"one": ONE, "two": TWO, "six": SIX}
+# name -> robots and the encoding of consensus messages
+SCENARIOS: dict[str, tuple[list[Robot], str]] = {
+    "one": (ONE, "full"), "two": (TWO, "full"), "six": (SIX, "full"),
+    "two-compact": (TWO, "compact")}
 TIMING = ("compute_ms", "wait_ms")
 
 
@@ -48,7 +51,8 @@ class Pair:
 def pair(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Pair:
     name = request.param
     base = tmp_path_factory.mktemp(name)
-    scenario = write_scenario(base / f"{name}.toml", SCENARIOS[name])
+    robots, encoding = SCENARIOS[name]
+    scenario = write_scenario(base / f"{name}.toml", robots, encoding=encoding)
     run_id = new_run_id()
     try:
         done = subprocess.run(
@@ -57,7 +61,7 @@ def pair(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactor
     finally:
         left = processes_of(run_id)
     simulate(load_scenario(scenario), base / "sim", run_id=run_id)  # same message sizes
-    return Pair(len(SCENARIOS[name]), 30, done.returncode, done.stderr, left,
+    return Pair(len(robots), 30, done.returncode, done.stderr, left,
                 base / "run", base / "sim")
 
 

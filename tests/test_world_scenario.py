@@ -284,7 +284,9 @@ def test_a_directory_is_not_a_scenario(tmp_path: Path) -> None:
 def test_missing_scenario() -> None:
     with pytest.raises(ScenarioError) as err:
         load_scenario("x")
-    assert str(err.value) == "no scenario file or shipped scenario named 'x' (shipped: paper)"
+    assert str(err.value) == ("no scenario file or shipped scenario named 'x' (shipped: "
+                              f"{', '.join(shipped_scenarios())})")
+    assert "paper" in str(err.value)
 
 
 def test_shipped_scenarios() -> None:

@@ -6,29 +6,40 @@ queries for each robot's ``AgentConfig`` (late agents fetch it) and for the run'
 ``WorldInfo``. Before timestep 0 it waits for every robot's agent (and, if asked, a
 recorder) to be alive.
 
+Link drops: ``Control`` requests (`cslam drop`, `cslam restore`) come as queries on the
+control keys; each is validated, applied to the link strengths from the next timestep
+on, and answered (with what was done, or why not). Drops of the scenario file and live
+ones alike are published on ``world/events`` as ``drop`` and ``restore`` events at the
+timestep they begin and end; so is every message the world rejects (a ``rejected``
+event, counted, with its sender and reason), as it happens.
+
 Stepping: in lock-step it publishes t + 1 once every live agent that was in step has
 reported t, or the step deadline passed (an agent that missed it is not waited for
 again until it has caught up); in real time it publishes every ``period / rate``
 seconds and slow agents fall behind. After the final timestep it waits for the final
-reports, publishes its traffic and rejections, and leaves: its liveliness token
-vanishing tells the others that the run is over.
+reports, publishes its traffic, and leaves: its liveliness token vanishing tells the
+others that the run is over.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import zenoh
 
 from protocol import WORLD_ID, Report, encode
 from protocol.accounting import ANY, Ledger
-from protocol.bus import Bus, Incoming, Presence, decode_incoming
+from protocol.bus import Bus, Incoming, Presence, Request, decode_incoming
 from protocol.errors import ProtocolError
 from protocol.keys import (
     AGENT,
     CONFIG,
+    CONTROL,
+    EVENTS,
     INFO,
     RECORDER,
     REPORT,
@@ -37,11 +48,14 @@ from protocol.keys import (
     TRUTH,
     WORLD,
     agent_key,
+    control_key,
     parse_key,
     robot_world_key,
     world_key,
 )
+from protocol.messages import Control, RunEvent
 from protocol.session import SessionError
+from world.radio import Cut, drop_changes, link_key
 from world.simulation import World, WorldStep
 
 log = logging.getLogger("cslam.world")
@@ -66,6 +80,20 @@ def _names(robots: set[int] | list[int]) -> str:
     return ", ".join(map(str, sorted(robots)))
 
 
+def _link_name(cut: Cut) -> str:
+    """``link 1-2`` for a pair of robots, ``robot 3`` for all of one robot's links."""
+    return f"robot {cut[0]}" if len(cut) == 1 else f"link {cut[0]}-{cut[1]}"
+
+
+def _done(msg: Control) -> str:
+    """What a control message does, for the reply: ``link 1-2 cut for 20 s``."""
+    what = _link_name(link_key(msg.robots.tolist()))
+    if msg.action == "restore":
+        return f"{what} restored"
+    cut = "isolated" if len(msg.robots) == 1 else "cut"
+    return f"{what} {cut} " + (f"for {msg.duration:g} s" if msg.duration else "until restored")
+
+
 class WorldProcess:
     """Runs ``world`` on a bus; ``run(bus)`` returns when the run is over. Building it
     checks every robot's configuration (``ScenarioError``), before any network."""
@@ -76,7 +104,7 @@ class WorldProcess:
         self.world, self.stepping = world, stepping
         self.run_id = world.run
         self.ledger = Ledger()
-        self.rejections: list[str] = []
+        self.rejected = 0
         self.alive: set[int] = set()
         self.recorders: set[int] = set()
         self.reported = {k: -1 for k in world.robot_ids}
@@ -84,6 +112,10 @@ class WorldProcess:
         self._info = encode(world.info())
         self.step_deadline_s = stepping.deadline_s * (world.scenario.consensus.iterations + 2)
         self._last_report = 0.0
+        self._cut: frozenset[Cut] = frozenset()  # drops in force at the latest timestep
+        self._clock: tuple[int, float] | None = None  # latest timestep published, its time
+        self._next_t = 0  # the next timestep to compute
+        self._over = False  # the final timestep is computed
 
     def run(self, bus: Bus) -> None:
         """Serve, wait for the agents, step to the end, publish the traffic."""
@@ -93,6 +125,8 @@ class WorldProcess:
         period = self.world.scenario.sensor.period / self.stepping.rate
         start = time.monotonic()
         while (ws := self.world.step()) is not None:
+            # a drop asked for from now on applies to the next timestep computed
+            self._next_t, self._over = ws.t + 1, ws.final
             if self.stepping.realtime:
                 self._pump_until(start + ws.t * period)
             self._publish(ws)
@@ -101,7 +135,9 @@ class WorldProcess:
             if not self.alive:
                 log.warning("every agent has left; the run ends at timestep %d", ws.t)
                 break
-        stats = self.ledger.stats(self.run_id, WORLD, WORLD_ID, self.rejections)
+        if self.rejected:
+            log.warning("run %s: rejected %d messages", self.run_id, self.rejected)
+        stats = self.ledger.stats(self.run_id, WORLD, WORLD_ID)
         self.bus.put(world_key(self.run_id, STATS), encode(stats))
 
     # --- set-up -------------------------------------------------------------------------
@@ -111,6 +147,7 @@ class WorldProcess:
         self.bus.answer(robot_world_key(run, "*", CONFIG), self._answer_config)
         self.bus.answer(world_key(run, INFO), self._answer_info)
         self.bus.subscribe(agent_key(run, "*", REPORT), REPORT)
+        self.bus.take_requests(control_key(run, "*"), CONTROL)
         self.bus.watch(AGENT)
         self.bus.watch(RECORDER)
         self.bus.announce(WORLD, WORLD_ID)
@@ -153,6 +190,11 @@ class WorldProcess:
 
     def _publish(self, ws: WorldStep) -> None:
         run = self.run_id
+        self._clock = (ws.t, ws.time)
+        for kind, cut in drop_changes(self._cut, ws.cut):  # the cause before the effects
+            log.info("timestep %d: %s %s", ws.t, kind, _link_name(cut))
+            self._event(kind, robots=list(cut))
+        self._cut = ws.cut
         payload = encode(ws.truth)
         self.bus.put(world_key(run, TRUTH), payload)
         self.ledger.sent([ANY], "truth", len(payload))
@@ -196,20 +238,61 @@ class WorldProcess:
             log.info("%s %d %s", ev.role, ev.ident, "joined" if ev.alive else "left")
         elif isinstance(ev, Incoming):
             self._on_report(ev)
+        elif isinstance(ev, Request):
+            self._on_control(ev)
 
     def _on_report(self, ev: Incoming) -> None:
         sender = ev.key.robot
-        self.ledger.received(sender, "report", len(ev.payload))
+        self.ledger.received(sender, REPORT, len(ev.payload))
         try:
             rep: Report = decode_incoming(ev, Report, self.run_id)
             if sender not in self.reported:
                 raise ProtocolError(f"robot {sender} is not in the world")
         except ProtocolError as err:
-            log.warning("rejected a report from %s: %s", sender, err)
-            self.rejections.append(f"{sender}: {err}")
+            self._reject(sender, REPORT, err)
             return
         self.reported[sender] = max(self.reported[sender], rep.t)
         self._last_report = time.monotonic()
+
+    # --- link drops and events ----------------------------------------------------------
+
+    def _on_control(self, req: Request) -> None:
+        """Apply a drop or restore from the next timestep on, and answer it."""
+        sender = req.key.robot
+        self.ledger.received(sender, CONTROL, len(req.payload))
+        try:
+            msg: Control = decode_incoming(req, Control, self.run_id)
+            robots = msg.robots.tolist()
+            if self._over:
+                req.refuse(f"run {self.run_id} is ending (its final timestep is out)")
+                return
+            drop = msg.action == "drop"
+            found = self.world.set_drop(robots[0], robots[1] if len(robots) == 2 else None,
+                                        drop, msg.duration or None)
+        except (ProtocolError, ValueError) as err:
+            self._reject(sender, CONTROL, err)
+            req.refuse(f"rejected: {err}")
+            return
+        if not found:
+            req.refuse(f"no live drop of {_link_name(link_key(robots))} to restore")
+            return
+        log.info("%s from timestep %d (asked by %d)", _done(msg), self._next_t, sender)
+        req.reply(f"{_done(msg)}, from timestep {self._next_t}")
+
+    def _reject(self, sender: int, kind: str, err: Exception) -> None:
+        """Count and log a message refused, and publish it as a ``rejected`` event."""
+        log.warning("rejected a %s from %s: %s", kind, sender, err)
+        self.rejected += 1
+        self._event("rejected", role=WORLD, robot=WORLD_ID, peer=sender,
+                    reason=f"{kind}: {err}")
+
+    def _event(self, kind: str, **fields: Any) -> None:
+        """Publish an event at the latest timestep published (none before the first)."""
+        t, when = self._clock if self._clock is not None else (None, None)
+        record = json.dumps({"time": when, "timestep": t, "kind": kind, **fields})
+        payload = encode(RunEvent(run=self.run_id, sender=WORLD_ID, record=record))
+        self.bus.put(world_key(self.run_id, EVENTS), payload)
+        self.ledger.sent([ANY], RunEvent.KIND, len(payload))
 
 
 def serve(world: World, stepping: Stepping, config: zenoh.Config) -> None:

@@ -48,7 +48,7 @@ import numpy as np
 from protocol.messages import WORLD_ID, AgentConfig, GroundTruth, SensorData, WorldInfo
 from world.motion import wrap_angle
 from world.mrclam import ROBOT_SUBJECTS, MrclamData, RobotLog, check_folder, load_mrclam
-from world.radio import LinkDrops, link_strengths
+from world.radio import Cut, LinkDrops, link_strengths
 from world.scenario import Scenario, ScenarioError, dump_scenario, scenario_from_dict
 from world.simulation import World, WorldStep, agent_config
 
@@ -225,19 +225,20 @@ class ReplayWorld:
         self._drops.require(robot)
         return agent_config(self.scenario, self.run, robot)
 
-    def set_drop(self, a: int, b: int | None, active: bool) -> None:
-        """Cut (``active``) or restore a live link drop: the link a-b, or with ``b``
-        None every link of a. Scheduled drops of the scenario apply regardless."""
-        self._drops.set(a, b, active)
+    def set_drop(self, a: int, b: int | None, active: bool, duration: float | None = None
+                 ) -> bool:
+        """As ``World.set_drop``."""
+        return self._drops.set(a, b, active, duration)
 
     # --- stepping ------------------------------------------------------------------------
 
-    def _links(self, t: int, poses: np.ndarray) -> np.ndarray:
-        """Signal strengths at timestep t, shape (K, K), 0 on the diagonal and where cut."""
+    def _links(self, t: int, poses: np.ndarray) -> tuple[np.ndarray, frozenset[Cut]]:
+        """Signal strengths at timestep t, shape (K, K), 0 on the diagonal and where cut,
+        and the cuts in force."""
         k = len(self.robot_ids)
         strength = (link_strengths(poses, self._radio_range) if self._radio_range > 0
                     else np.ones((k, k)) - np.eye(k))
-        return np.where(self._drops.cuts(float(self.times[t])), 0.0, strength)
+        return self._drops.apply(float(self.times[t]), strength)
 
     def step(self) -> WorldStep | None:
         """The next timestep, or None once the final one has been produced."""
@@ -246,7 +247,7 @@ class ReplayWorld:
             return None
         time, final = float(self.times[t]), t == self.steps - 1
         poses = self._truth[t]
-        links = self._links(t, poses)
+        links, cut = self._links(t, poses)
         detects = np.zeros(links.shape, dtype=bool)
         sensor = {robot: self._sense(k, robot, t, time, links[k], detects[k], final)
                   for k, robot in enumerate(self.robot_ids)}
@@ -254,7 +255,7 @@ class ReplayWorld:
                             robot_ids=self._ids.copy(), poses=poses.copy(), links=links,
                             detects=detects, valid=self._valid[t].copy(), final=final)
         self._t = t + 1
-        return WorldStep(t=t, time=time, sensor=sensor, truth=truth, final=final)
+        return WorldStep(t=t, time=time, sensor=sensor, truth=truth, final=final, cut=cut)
 
     def _sense(self, k: int, robot: int, t: int, time: float, links: np.ndarray,
                detects: np.ndarray, final: bool) -> SensorData:

@@ -33,7 +33,14 @@ from typing import Any
 
 import numpy as np
 
-from protocol.messages import ASSOCIATIONS, METHODS, MOTION_MODELS, RESAMPLERS
+from protocol.messages import (
+    ASSOCIATIONS,
+    ENCODINGS,
+    METHODS,
+    MOTION_MODELS,
+    PROPOSALS,
+    RESAMPLERS,
+)
 
 MAX_ROBOT_ID = 1 << 20
 MAX_LANDMARKS = 100_000
@@ -279,6 +286,7 @@ class FilterSpec:
     resampler: str = _rule("systematic", _Choice(RESAMPLERS))
     gate_known: float = _rule(9.21, _Real(0, low_open=True))
     gate_new: float = _rule(13.82, _Real(0, low_open=True))
+    proposal: str = _rule("fastslam1", _Choice(PROPOSALS))
 
 
 @dataclass(frozen=True)
@@ -296,6 +304,7 @@ class ConsensusSpec:
     iterations: int = _rule(20, _Int(1, 1000))
     tolerance: float = _rule(1e-3, _Real(0))
     map_gate: float = _rule(9.21, _Real(0, low_open=True))
+    encoding: str = _rule("full", _Choice(ENCODINGS))
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ import numpy as np
 
 from protocol.messages import WORLD_ID, AgentConfig, GroundTruth, SensorData, WorldInfo
 from world.motion import Controller, Drive, Pose, Route, drive, wrap
-from world.radio import LinkDrops, link_strengths
+from world.radio import Cut, LinkDrops, link_strengths
 from world.scenario import Scenario, ScenarioError, dump_scenario
 from world.sensors import add_noise, in_view, polar, robot_detections
 
@@ -30,13 +30,15 @@ CONTROL_NOISE, OBSERVATION_NOISE, DETECTION_NOISE, SHUFFLE = range(4)
 @dataclass(frozen=True, eq=False)
 class WorldStep:
     """Everything the world produces at timestep ``t``: each robot's own sensor data
-    (for its agent) and the ground truth (for the recorder only)."""
+    (for its agent), the ground truth (for the recorder only) and the link drops in
+    force (``world.radio.Cut``s)."""
 
     t: int
     time: float
     sensor: dict[int, SensorData]
     truth: GroundTruth
     final: bool
+    cut: frozenset[Cut]
 
 
 def agent_config(s: Scenario, run: str, robot: int) -> AgentConfig:
@@ -69,7 +71,8 @@ def agent_config(s: Scenario, run: str, robot: int) -> AgentConfig:
         detect_sigma_bearing=math.radians(s.detect.sigma_bearing_deg),
         detect_sigma_heading=math.radians(s.detect.sigma_heading_deg),
         gate_known=s.filter.gate_known, gate_new=s.filter.gate_new,
-        map_gate=s.consensus.map_gate)
+        map_gate=s.consensus.map_gate, proposal=s.filter.proposal,
+        encoding=s.consensus.encoding)
 
 
 def _rngs(seed: int, robot: int) -> list[np.random.Generator]:
@@ -132,10 +135,13 @@ class World:
 
     # --- link drops ----------------------------------------------------------------------
 
-    def set_drop(self, a: int, b: int | None, active: bool) -> None:
+    def set_drop(self, a: int, b: int | None, active: bool, duration: float | None = None
+                 ) -> bool:
         """Cut (``active``) or restore a live link drop: the link a-b, or with ``b``
-        None every link of a. Scheduled drops of the scenario apply regardless."""
-        self._drops.set(a, b, active)
+        None every link of a; a cut lasts ``duration`` seconds of simulated time from
+        the next timestep (None: until restored). Scheduled drops of the scenario apply
+        regardless. Return False for a restore with no live drop to end."""
+        return self._drops.set(a, b, active, duration)
 
     # --- stepping ------------------------------------------------------------------------
 
@@ -154,7 +160,7 @@ class World:
         final = t == s.steps - 1 or all(state.finished(route) for state, route
                                         in zip(self._states, self._routes, strict=True))
 
-        links = np.where(self._drops.cuts(time), 0.0, link_strengths(poses, s.radio.range))
+        links, cut = self._drops.apply(time, link_strengths(poses, s.radio.range))
         detects, det = robot_detections(poses, s.detect.max_range,
                                         np.deg2rad(s.detect.fov_deg))
         z = polar(poses, self._landmarks)
@@ -167,7 +173,7 @@ class World:
                             detects=detects, valid=np.ones(len(self._ids), bool),
                             final=final)
         self._t, self._done = t + 1, final
-        return WorldStep(t=t, time=time, sensor=sensor, truth=truth, final=final)
+        return WorldStep(t=t, time=time, sensor=sensor, truth=truth, final=final, cut=cut)
 
     def _sense(self, robot: int, t: int, time: float, controls: np.ndarray,
                z: np.ndarray, seen: np.ndarray, det: np.ndarray, detects: np.ndarray,

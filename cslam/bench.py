@@ -1,0 +1,69 @@
+"""`cslam bench`: what the filter, the consensus and the runtime cost, as medians with min
+and max, written as JSON and a PNG of the scaling curves (the measurements are in
+``cslam.measure``, imported only when a bench runs).
+
+    cslam bench                       # the full set (about an hour on 2 cores)
+    cslam bench --quick --json b.json # a reduced set in under 10 minutes
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def scaling_figure(result: dict[str, Any], path: Path) -> Path:
+    """Wall seconds per timestep and real-time factor against the robot count."""
+    from cslam.plots import new_figure, save
+
+    fig, axes = new_figure(1, 2, width=9.0, row_height=3.2)
+    robots = sorted(int(k) for k in result["scaling_detail"])
+    per = [result["scaling_detail"][str(k)]["wall_s_per_timestep"] for k in robots]
+    rtf = [result["scaling_detail"][str(k)]["realtime_factor"] for k in robots]
+    for ax, series, label in ((axes[0, 0], per, "wall s per timestep"),
+                              (axes[0, 1], rtf, "real-time factor")):
+        med = [s["median"] for s in series]
+        err = [[m - s["min"] for m, s in zip(med, series, strict=True)],
+               [s["max"] - m for m, s in zip(med, series, strict=True)]]
+        ax.errorbar(robots, med, yerr=err, marker="o", capsize=3)
+        ax.set_xlabel("robots")
+        ax.set_ylabel(label)
+        ax.set_xticks(robots)
+        ax.grid(alpha=0.3)
+    linear = [per[0]["median"] * k / robots[0] for k in robots]
+    axes[0, 0].plot(robots, linear, "--", color="grey", label="linear from 4")
+    axes[0, 0].legend()
+    fig.suptitle("cslam run, lock-step, on this machine")
+    return save(fig, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="cslam bench", description=__doc__.split("\n\n")[0])
+    add_bench_arguments(p)
+    return bench(p.parse_args(argv))
+
+
+def add_bench_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--quick", action="store_true", help="a reduced set, under 10 minutes")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the figures here "
+                   "(default: bench.json)")
+    p.add_argument("--png", type=Path, metavar="FILE", help="the scaling curves (default: "
+                   "next to the JSON file, .png)")
+
+
+def bench(args: argparse.Namespace) -> int:
+    from cslam.measure import run_bench
+
+    path = args.json or Path("bench.json")
+    result = run_bench(args.quick)
+    path.write_text(json.dumps(result, indent=2))
+    png = scaling_figure(result, args.png or path.with_suffix(".png"))
+    print(f"figures in {path} and {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

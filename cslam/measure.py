@@ -1,0 +1,400 @@
+"""The measurements of `cslam bench` (see cslam/bench.py): what the filter, the
+consensus and the runtime cost, as medians with min and max.
+
+Figures (JSON keys of ``run_bench``): ``filter_ms`` (one FastSLAM timestep vs particles
+and landmarks), ``filter_us_per_control_step`` (FastSLAM 1.0, 100 particles, 35 landmarks, known
+association, one observation every 8 control steps, averaged over a run),
+``consensus_local_ms`` (one consensus iteration in one process vs particles and
+neighbours), ``consensus_iteration_ms`` (25 particles, 100 landmarks, two agent
+processes over Zenoh), ``bytes_per_iteration`` (one particle set, full and compact),
+``compact_bytes_ratio`` (bytes per timestep, compact over full, default scenario),
+``realtime_factor`` (default `cslam run`), ``scaling`` (robots -> wall seconds per
+timestep of `cslam run`, lock-step).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.agent import CONSENSUS, SENSE, Agent, Received
+from agents.compact import CompactCodec
+from agents.fastslam import FilterParams, predict, slam_step
+from agents.particles import ParticleSet
+from agents.se2 import wrap_angle
+from protocol import AgentConfig, ConsensusMsg, SensorData, decode, encode
+from world.scenario import Scenario, load_scenario, parse_scenario
+from world.simulation import World
+
+OBSERVED = 10  # landmarks in range at the filter benchmark's map density
+LANDMARKS = 100  # per particle, in the consensus benchmarks
+SCALING_SCENARIOS = {4: "paper", 8: "tiles8", 16: "tiles16", 32: "tiles32"}
+
+
+def stats(values: list[float]) -> dict[str, float]:
+    return {"median": float(statistics.median(values)), "min": float(min(values)),
+            "max": float(max(values))}
+
+
+def shown(s: dict[str, float], unit: str = "", digits: int = 3) -> str:
+    return (f"{s['median']:.{digits}f}{unit} [{s['min']:.{digits}f}, "
+            f"{s['max']:.{digits}f}]")
+
+
+def paper_config(**kw: Any) -> AgentConfig:
+    """The paper scenario's agent configuration with some fields replaced."""
+    return replace(World(load_scenario("paper"), "bench").agent_config(1), **kw)
+
+
+def mapped_particles(n: int, landmarks: np.ndarray, rng: np.random.Generator) -> ParticleSet:
+    """N particles at the origin that all hold every landmark (labels = ids)."""
+    m = landmarks.shape[0]
+    ps = ParticleSet.empty(n, capacity=m)
+    means = np.tile(landmarks, (n, 1)) + rng.normal(0, 0.3, (n * m, 2))
+    ps.insert(np.repeat(np.arange(n), m), means, np.tile(np.eye(2) * 0.2, (n * m, 1, 1)),
+              np.tile(np.arange(m), n), 10)
+    return ps
+
+
+# --- the filter -------------------------------------------------------------------------
+
+
+def filter_step_ms(n: int, m: int, known: bool, rng: np.random.Generator,
+                   steps: int = 40) -> float:
+    """Median time of a FastSLAM timestep (8 control steps, the landmarks in range,
+    resampling when needed) with ``m`` landmarks already mapped, driving an arc."""
+    p = FilterParams.from_config(paper_config(association="known" if known else "unknown"))
+    # A square world with the density at which about OBSERVED landmarks are in range.
+    half = 0.5 * np.sqrt(np.pi * p.sensor_range**2 * m / OBSERVED)
+    landmarks = rng.uniform(-half, half, (m, 2))
+    ps = mapped_particles(n, landmarks, rng)
+    pose = np.zeros((1, 3))
+    truth = replace(p, sigma_v=0.0, sigma_turn=0.0)
+    dts, steer = np.full(8, 0.025), np.tile([3.0, 0.05], (8, 1))
+    times = []
+    for t in range(steps):
+        pose = predict(pose, dts, steer, truth, rng)
+        controls = steer + rng.normal(0, 1, (8, 2)) * [1.0, 0.17]
+        d = landmarks - pose[0, :2]
+        r = np.hypot(d[:, 0], d[:, 1])
+        near = np.nonzero(r < p.sensor_range)[0]
+        z = np.column_stack([r[near] + rng.normal(0, 1, near.size),
+                             wrap_angle(np.arctan2(d[near, 1], d[near, 0]) - pose[0, 2]
+                                        + rng.normal(0, 0.17, near.size))])
+        started = time.perf_counter()
+        slam_step(ps, dts, controls, z, near.astype(np.int32), p, rng, 1, t)
+        times.append(time.perf_counter() - started)
+    return float(np.median(times) * 1e3)
+
+
+TARGET_SCENARIO = """
+name = "filter-target"
+seed = 1
+steps = 400
+association = "known"
+[world]
+size = [60.0, 60.0]
+landmark_count = 35
+[filter]
+particles = 100
+[consensus]
+method = "single"
+[[robots]]
+id = 1
+start = [10.0, 10.0, 0.0]
+waypoints = [[50.0, 10.0], [50.0, 50.0], [10.0, 50.0]]
+"""
+
+
+def filter_us_per_control_step(seed: int) -> float:
+    """Compute per control step, averaged over a whole single-robot run of FastSLAM 1.0
+    with 100 particles, 35 landmarks, known association, dt 0.025 s and an observation
+    every 0.2 s (the filter only: sensing is the world's)."""
+    world = World(parse_scenario(TARGET_SCENARIO.replace("seed = 1", f"seed = {seed}"),
+                                 "target"), "bench")
+    cfg = world.agent_config(1)
+    p = FilterParams.from_config(cfg)
+    ps, rng = ParticleSet.empty(cfg.particles), np.random.default_rng(seed)
+    data = [ws.sensor[1] for ws in iter(world.step, None)]
+    started = time.perf_counter()
+    for m in data:
+        slam_step(ps, m.dts, m.controls, m.obs, m.obs_ids, p, rng, 1, m.t)
+    return (time.perf_counter() - started) / sum(m.dts.size for m in data) * 1e6
+
+
+# --- consensus in one process -----------------------------------------------------------
+
+
+def _sense(robot: int, neighbours: list[int]) -> SensorData:
+    return SensorData(
+        run="bench", sender=0, robot=robot, t=0, time=0.0, dts=np.zeros(0),
+        controls=np.zeros((0, 2)), obs=np.zeros((0, 2)), obs_ids=np.zeros(0, np.int32),
+        det_ids=np.zeros(0, np.int32), det=np.zeros((0, 3)), det_has_heading=np.zeros(0, bool),
+        nbr_ids=np.array(neighbours, np.int32), nbr_strength=np.full(len(neighbours), 0.9),
+        final=False)
+
+
+def consensus_local_ms(n: int, method: str, neighbours: int, rounds: int = 20) -> float:
+    """Median time of one consensus iteration for one agent (its share of decoding,
+    aligning, updating and encoding) in a fully connected group of 1 + ``neighbours``
+    merged robots with 100 shared landmarks."""
+    rng = np.random.default_rng(3)
+    landmarks = rng.uniform(0, 100, (LANDMARKS, 2))
+    ids = list(range(1, neighbours + 2))
+    agents = {}
+    for k in ids:
+        a = Agent(paper_config(robot=k, particles=n, iterations=1000, tolerance=0.0,
+                               association="known", method=method))
+        a.ps = mapped_particles(n, landmarks, rng)
+        a.ps.log_w = rng.normal(0, 1, n)
+        a.ps.normalise()
+        a.frame = 1  # already merged: every iteration fuses
+        agents[k] = a
+    outs = {k: a.handle(Received(SENSE, 0, encode(_sense(k, [j for j in ids if j != k]))), 0.0)
+            for k, a in agents.items()}
+    times = []
+    for _ in range(rounds):
+        started = time.perf_counter()
+        new: dict[int, list] = {k: [] for k in ids}
+        for k, a in agents.items():
+            for j in ids:
+                if j != k:
+                    for s in outs[j]:
+                        if s.channel == CONSENSUS:
+                            new[k] += a.handle(Received(CONSENSUS, j, s.payload), 0.0)
+        outs = new
+        times.append((time.perf_counter() - started) / len(ids))
+    return float(np.median(times) * 1e3)
+
+
+def particle_set(run: str, robot: int, n: int, iteration: int) -> ConsensusMsg:
+    """A particle set of ``n`` particles that all hold ``LANDMARKS`` landmarks."""
+    rng = np.random.default_rng(robot)
+    covs = np.tile(np.eye(2) * 0.5, (n, LANDMARKS, 1, 1))
+    return ConsensusMsg(
+        run=run, sender=robot, t=0, iteration=iteration, frame=robot, degree=1,
+        change=-1.0, log_w=np.full(n, -np.log(n)), poses=rng.normal(0, 1, (n, 3)),
+        means=rng.uniform(0, 100, (n, LANDMARKS, 2)), covs=covs,
+        labels=np.tile(np.arange(LANDMARKS, dtype=np.int64), (n, 1)),
+        counts=np.full((n, LANDMARKS), 5, np.int16), det_ids=np.zeros(0, np.int32),
+        det=np.zeros((0, 3)), det_has_heading=np.zeros(0, bool),
+        frame_from=np.zeros(0, np.int32), frame_to=np.zeros(0, np.int32),
+        frame_T=np.zeros((0, 3)))
+
+
+def bytes_per_iteration(n: int) -> dict[str, int]:
+    """Encoded size of one particle set: full, compact as a full set, and compact as a
+    delta in which a tenth of the landmarks moved."""
+    msg = particle_set("bench", 1, n, 1)
+    ps = ParticleSet(msg.log_w.copy(), msg.poses.copy(), msg.means.copy(), msg.covs.copy(),
+                     msg.labels.copy(), msg.counts.copy())
+    codec, peer = CompactCodec(1), CompactCodec(2)
+    first = codec.outgoing(msg, ps, [2])
+    peer.incoming(first)
+    ack = peer.outgoing(particle_set("bench", 2, n, 1), ps.copy(), [1])
+    codec.incoming(ack)
+    ps.means[:, : LANDMARKS // 10] += 0.5
+    second = codec.outgoing(replace(msg, iteration=2, means=ps.means), ps, [2])
+    return {"full": len(encode(msg)), "compact_full_set": len(encode(first)),
+            "compact_delta_10pct": len(encode(second))}
+
+
+# --- over Zenoh -------------------------------------------------------------------------
+
+
+def exchange(robot: int, other: int, port: int, listen: bool, n: int,
+             iterations: int) -> list[float]:
+    """Take part in ``iterations`` exchanges with ``other``; return the seconds from
+    publishing each of this robot's sets to holding the other's of that iteration."""
+    from protocol.bus import AGENT, Bus, Incoming, Presence
+    from protocol.keys import agent_key
+    from protocol.session import build_config
+
+    endpoint = f"tcp/127.0.0.1:{port}"
+    config = (build_config([], [endpoint]) if listen
+              else build_config([endpoint], ["tcp/127.0.0.1:0"]))
+    with Bus.open(config, "bench") as bus:
+        bus.subscribe(agent_key("bench", other, CONSENSUS), CONSENSUS)
+        bus.watch(AGENT)
+        bus.announce(AGENT, robot)
+        while not isinstance(ev := bus.next(30.0), Presence) or ev.ident != other:
+            assert ev is not None, "the other agent did not come"
+        time.sleep(0.5)  # both subscriptions in place
+        msgs = [encode(particle_set("bench", robot, n, i)) for i in range(1, 3)]
+        key = agent_key("bench", robot, CONSENSUS)
+        times = []
+        for i in range(1, iterations + 1):
+            started = time.perf_counter()
+            bus.put(key, msgs[i % 2])
+            while True:
+                ev = bus.next(30.0)
+                assert ev is not None, "the other agent went silent"
+                if isinstance(ev, Incoming):
+                    decode(ev.payload)
+                    break
+            times.append(time.perf_counter() - started)
+        time.sleep(0.5)  # let the other one get its last message
+    return times
+
+
+def zenoh_iteration_ms(n: int, iterations: int) -> dict[str, float]:
+    """One consensus iteration between two agent processes over Zenoh on 127.0.0.1."""
+    from cslam.launcher import free_port
+
+    port = free_port()
+    peer = subprocess.Popen([sys.executable, "-m", "cslam.measure", "--peer", str(port),
+                             "--particles", str(n), "--iterations", str(iterations)])
+    try:
+        times = exchange(1, 2, port, True, n, iterations)
+    finally:
+        peer.wait(timeout=60)
+    ms = np.array(times[10:]) * 1e3  # without the warm-up
+    return {"median": float(np.median(ms)), "min": float(ms.min()), "max": float(ms.max()),
+            "p90": float(np.percentile(ms, 90))}
+
+
+# --- whole runs -------------------------------------------------------------------------
+
+
+def _with(scenario: Scenario, **consensus: Any) -> Scenario:
+    return replace(scenario, consensus=replace(scenario.consensus, **consensus))
+
+
+def compact_bytes_ratio(steps: int | None, seed: int = 1) -> dict[str, float]:
+    """Bytes per timestep and accuracy of the default scenario with the full and the
+    compact encoding (one-process driver; the bytes are what the network carries)."""
+    from cslam.sim import simulate
+
+    out: dict[str, float] = {}
+    paper = load_scenario("paper").with_overrides(steps=steps, seed=seed)
+    with tempfile.TemporaryDirectory() as work:
+        for encoding in ("full", "compact"):
+            s = simulate(_with(paper, encoding=encoding), Path(work) / encoding)
+            t = s["totals"]
+            out[f"{encoding}_bytes_per_step"] = (t["bytes_sent"] + t["bytes_recv"]) / (
+                t["rows"] or 1)
+            out[f"{encoding}_map_error_m"] = t["map_error_m"]
+            out[f"{encoding}_ate_m"] = t["ate_rmse_m"]
+    out["ratio"] = out["compact_bytes_per_step"] / out["full_bytes_per_step"]
+    return out
+
+
+def timed_run(args: list[str]) -> tuple[float, dict]:
+    """Wall seconds of a `cslam run` and its summary."""
+    with tempfile.TemporaryDirectory() as work:
+        started = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "cslam", "run", "--quiet", "--no-dashboard",
+                        f"--out={Path(work) / 'r'}", *args], check=True,
+                       stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - started
+        return wall, json.loads((Path(work) / "r" / "summary.json").read_text())
+
+
+def scaling(robot_counts: list[int], steps: int, repeats: int) -> dict[str, Any]:
+    """Wall seconds per timestep and real-time factor of `cslam run` (lock-step) on the
+    paper scenario and its tiled copies."""
+    out: dict[str, Any] = {}
+    for k in robot_counts:
+        walls, per_step, rtf = [], [], []
+        for _ in range(repeats):
+            wall, summary = timed_run([f"--scenario={SCALING_SCENARIOS[k]}",
+                                       f"--steps={steps}"])
+            done = summary["totals"]["steps"]
+            walls.append(wall)
+            per_step.append(wall / done)
+            rtf.append(0.2 * done / wall)
+        out[str(k)] = {"wall_s": stats(walls), "wall_s_per_timestep": stats(per_step),
+                       "realtime_factor": stats(rtf), "steps": steps}
+        print(f"  {k:2d} robots: {shown(out[str(k)]['wall_s_per_timestep'], ' s', 3)} "
+              f"per timestep, real-time factor {shown(out[str(k)]['realtime_factor'])}",
+              flush=True)
+    return out
+
+
+# --- the whole bench --------------------------------------------------------------------
+
+
+def repeat(f: Callable[[], float], times: int) -> dict[str, float]:
+    return stats([f() for _ in range(times)])
+
+
+def run_bench(quick: bool) -> dict[str, Any]:
+    """Every figure, printed as it comes; the dict is what the JSON file holds."""
+    reps = 1 if quick else 5
+    rng = np.random.default_rng(1)
+    result: dict[str, Any] = {"quick": quick}
+    print("FastSLAM timestep, ms: median [min, max]", flush=True)
+    grid = []
+    for known in (False, True):
+        for n in ((25, 100) if quick else (25, 100, 1000)):
+            for m in ((30, 100) if quick else (30, 100, 300)):
+                s = repeat(lambda n=n, m=m, known=known: filter_step_ms(n, m, known, rng), reps)
+                grid.append({"association": "known" if known else "unknown", "particles": n,
+                             "landmarks": m, **s})
+                print(f"  {grid[-1]['association']:>7} N={n:<4} landmarks={m:<3} {shown(s)}",
+                      flush=True)
+    result["filter_ms"] = grid
+    filter_us_per_control_step(1)  # warm-up: compiled kernels load or compile once
+    s = repeat(lambda: filter_us_per_control_step(1), 3 if quick else 5)
+    result["filter_us_per_control_step"] = s["median"]
+    result["filter_us_per_control_step_spread"] = s
+    print(f"FastSLAM 1.0, 100 particles, 35 landmarks, known: {shown(s, ' us', 1)} per "
+          "control step (target <= 20)", flush=True)
+    print("consensus iteration in one process, ms per agent", flush=True)
+    local = []
+    for method in ("posterior", "weight"):
+        for n in (25, 100):
+            for nb in ((1, 2) if quick else (1, 2, 4)):
+                s = repeat(lambda n=n, method=method, nb=nb: consensus_local_ms(n, method, nb),
+                           reps)
+                local.append({"method": method, "particles": n, "neighbours": nb, **s})
+                print(f"  {method:>9} N={n:<3} neighbours={nb} {shown(s)}", flush=True)
+    result["consensus_local_ms"] = local
+    zen = {str(n): zenoh_iteration_ms(n, 100 if quick else 300) for n in (25, 100)}
+    result["consensus_iteration_ms"] = zen["25"]["median"]
+    result["consensus_zenoh_ms"] = zen
+    print(f"consensus iteration over Zenoh, 100 landmarks: 25 particles "
+          f"{shown(zen['25'], ' ms', 2)}, 100 particles {shown(zen['100'], ' ms', 2)} "
+          "(target at 25: <= 3 ms)", flush=True)
+    result["bytes_per_iteration"] = {str(n): bytes_per_iteration(n) for n in (25, 100)}
+    print(f"bytes per particle set: {result['bytes_per_iteration']}", flush=True)
+    ratio = compact_bytes_ratio(150 if quick else None)
+    result["compact_bytes_ratio"] = ratio["ratio"]
+    result["compact"] = ratio
+    print(f"compact / full bytes per timestep, default scenario: {ratio['ratio']:.3f} "
+          f"(target <= 0.35); map error {ratio['full_map_error_m']:.3f} -> "
+          f"{ratio['compact_map_error_m']:.3f} m, ATE {ratio['full_ate_m']:.3f} -> "
+          f"{ratio['compact_ate_m']:.3f} m", flush=True)
+    runs = [timed_run([]) for _ in range(1 if quick else 3)]
+    walls = [wall for wall, _ in runs]
+    simulated = 0.2 * runs[0][1]["totals"]["steps"]
+    result["realtime_factor"] = simulated / statistics.median(walls)
+    result["default_run_wall_s"] = stats(walls)
+    print(f"default cslam run: {shown(stats(walls), ' s', 1)}, real-time factor "
+          f"{result['realtime_factor']:.1f} (target >= 10)", flush=True)
+    print("cslam run vs robot count (lock-step), wall s per timestep", flush=True)
+    result["scaling_detail"] = scaling([4, 8, 16, 32], 30 if quick else 150, 1 if quick else 3)
+    result["scaling"] = {k: v["wall_s_per_timestep"]["median"]
+                         for k, v in result["scaling_detail"].items()}
+    return result
+
+
+if __name__ == "__main__":  # the other agent of ``zenoh_iteration_ms``
+    import argparse as _argparse
+
+    _p = _argparse.ArgumentParser()
+    _p.add_argument("--peer", type=int, required=True)
+    _p.add_argument("--particles", type=int, default=25)
+    _p.add_argument("--iterations", type=int, default=300)
+    _a = _p.parse_args()
+    exchange(2, 1, _a.peer, False, _a.particles, _a.iterations)

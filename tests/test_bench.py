@@ -1,0 +1,22 @@
+"""The cheap parts of `cslam bench` (the measurements themselves are not tests)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cslam.bench import scaling_figure
+from cslam.measure import bytes_per_iteration
+
+
+def test_compact_particle_sets_are_smaller_and_deltas_smaller_still() -> None:
+    sizes = bytes_per_iteration(25)
+    assert sizes["compact_full_set"] < 0.45 * sizes["full"]
+    assert sizes["compact_delta_10pct"] < 0.2 * sizes["compact_full_set"]
+
+
+def test_scaling_figure_is_a_png(tmp_path: Path) -> None:
+    spread = {"median": 1.0, "min": 0.9, "max": 1.1}
+    result = {"scaling_detail": {str(k): {"wall_s_per_timestep": spread,
+                                          "realtime_factor": spread} for k in (4, 8)}}
+    path = scaling_figure(result, tmp_path / "s.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
