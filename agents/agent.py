@@ -405,7 +405,7 @@ class Agent:
             if same:
                 self._fuse(step, same)
                 step.fused = True
-            change = state_change(before, self.ps)
+            change = state_change(before, self.ps, self.params.kernels)
         step.updates = step.iteration
         step.last_change = change if np.isfinite(change) else -1.0
         if step.iteration >= self._iterations:
@@ -546,12 +546,12 @@ class Agent:
         ps = self.ps
         if method == "weight":
             log_w = weight_consensus_weights(ps, views, self_w)
-            fuse_landmarks(ps, views, self_w)
+            fuse_landmarks(ps, views, self_w, self.params.kernels)
             ps.log_w = log_w
         elif method == "posterior":
             log_w = posterior_consensus_weights(ps, views, self_w)
             poses = posterior_consensus_poses(ps, views, self_w)
-            fuse_landmarks(ps, views, self_w)
+            fuse_landmarks(ps, views, self_w, self.params.kernels)
             ps.log_w, ps.poses = log_w, poses
         if self.params.known:
             add_missing_landmarks(ps, views)

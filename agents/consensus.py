@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents import consensus_kernels
 from agents.linalg import inv2, logsumexp, mahalanobis2
 from agents.particles import ParticleSet
 from agents.se2 import mean_pose, wrap_angle
@@ -116,14 +117,25 @@ def _information(means: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, ...]:
     return yxx, yxy, yyy, yxx * mx + yxy * my, yxy * mx + yyy * my
 
 
-def fuse_landmarks(ps: ParticleSet, views: list[NeighbourView], self_weight: float) -> None:
+def fuse_landmarks(ps: ParticleSet, views: list[NeighbourView], self_weight: float,
+                   compiled: bool = False) -> None:
     """Average each of our landmarks with the neighbours' estimates of it in information
     form; a neighbour lacking it contributes our own estimate (its weight stays home).
+    ``compiled``: through the kernels of ``agents.consensus_kernels`` (same arithmetic).
 
     Y = sum_j w_j Sigma_j^-1,  y = sum_j w_j Sigma_j^-1 mu_j,  Sigma = Y^-1, mu = Sigma y
     """
     width = ps.width
     if width == 0 or not views:
+        return
+    if compiled:
+        k = consensus_kernels.compiled()
+        own_info = k.information(ps.means, ps.covs, ps.labels, width)
+        acc_info = own_info.copy()
+        for v in views:
+            k.fuse_add(acc_info, own_info, ps.labels, v.means, v.covs, v.pair, v.align,
+                       v.weight)
+        k.fuse_finish(acc_info, ps.means, ps.covs, ps.labels)
         return
     mine = ps.labels[:, :width] >= 0
     own = _information(ps.means[:, :width], ps.covs[:, :width])
@@ -294,18 +306,25 @@ def posterior_consensus_poses(ps: ParticleSet, views: list[NeighbourView],
     return out
 
 
-def state_change(before: ParticleSet, after: ParticleSet) -> float:
+def state_change(before: ParticleSet, after: ParticleSet, compiled: bool = False) -> float:
     """Largest change between two states of the same particles: weights relative to
     uniform (|dw| N), positions and landmark means in metres, headings in radians.
-    Landmarks that appeared count as an infinite change."""
+    Landmarks that appeared count as an infinite change. ``compiled``: the landmark
+    part through ``agents.consensus_kernels``."""
     n = before.n
     dw = np.abs(after.weights() - before.weights()).max() * n
     dp = np.abs(after.poses[:, :2] - before.poses[:, :2]).max()
     dth = np.abs(wrap_angle(after.poses[:, 2] - before.poses[:, 2])).max()
     width = max(before.width, after.width)
     lb, la = before.labels[:, :width], after.labels[:, :width]
-    if la.shape != lb.shape or (la != lb).any():
+    if la.shape != lb.shape:
         return float("inf")
-    used = la >= 0
-    dm = np.abs(after.means[:, :width] - before.means[:, :width])[used].max(initial=0.0)
+    if compiled:
+        dm = consensus_kernels.compiled().landmark_change(before.labels, before.means,
+                                                          after.labels, after.means, width)
+    elif (la != lb).any():
+        return float("inf")
+    else:
+        used = la >= 0
+        dm = np.abs(after.means[:, :width] - before.means[:, :width])[used].max(initial=0.0)
     return float(max(dw, dp, dth, dm))

@@ -39,7 +39,7 @@ class FilterParams:
     resample_ess: float
     resampler: Callable[[np.ndarray, np.random.Generator], np.ndarray]
     proposal: str = "fastslam1"  # or "fastslam2"
-    kernels: bool = kernels.AVAILABLE  # compiled loops where they apply (known, 1.0)
+    kernels: bool = kernels.AVAILABLE  # compiled loops where they apply (known 1.0, fusion)
 
     @classmethod
     def from_config(cls, cfg: AgentConfig) -> FilterParams:

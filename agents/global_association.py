@@ -26,8 +26,10 @@ def match_indices(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
     means_* : shape (A, 2) / (B, 2);  covs_* : shape (A, 2, 2) / (B, 2, 2);
     labels_* : shape (A,) / (B,);  gate : chi-square bound  ->  two int arrays, shape (P,)
     """
-    ia = np.nonzero(~np.isin(labels_a, labels_b))[0]
-    ib = np.nonzero(~np.isin(labels_b, labels_a))[0]
+    # A few hundred labels at most: the full comparison beats np.isin's sorting.
+    same = labels_a[:, None] == labels_b[None, :]
+    ia = np.nonzero(~same.any(axis=1))[0]
+    ib = np.nonzero(~same.any(axis=0))[0]
     if ia.size == 0 or ib.size == 0:
         return ia[:0], ib[:0]
     d = means_a[ia, None, :] - means_b[None, ib, :]

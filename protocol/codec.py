@@ -60,7 +60,7 @@ def _unpack_array(name: str, raw: Any) -> np.ndarray:
     if len(data) != count * dt.itemsize:
         raise ProtocolError(f"field {name!r}: {len(data)} bytes for shape {shape} of {dtype}")
     arr = np.frombuffer(data, dtype=dt).reshape(shape)
-    if dt.kind == "b" and arr.size and not np.isin(arr.view(np.uint8), (0, 1)).all():
+    if dt.kind == "b" and arr.size and arr.view(np.uint8).max() > 1:
         raise ProtocolError(f"field {name!r}: booleans must be 0 or 1")
     return arr
 

@@ -156,11 +156,17 @@ class ConsensusMsg:
         dims = validate(self)
         if dims["N"] == 0:
             raise ProtocolError("field 'log_w': empty particle set")
-        c = self.covs[self.labels >= 0]
-        scale = np.abs(c[:, 0, 0]) + np.abs(c[:, 1, 1])
-        if (np.abs(c[:, 0, 1] - c[:, 1, 0]) > 1e-9 * scale).any():
-            raise ProtocolError("field 'covs': a covariance is not symmetric")
-        _sym_pd("covs", c[:, 0, 0], c[:, 0, 1], c[:, 1, 1])
+        # Over every slot, masked afterwards: cheaper than gathering the used ones.
+        c = self.covs
+        sxx, sxy, syx, syy = c[..., 0, 0], c[..., 0, 1], c[..., 1, 0], c[..., 1, 1]
+        used = self.labels >= 0
+        with np.errstate(invalid="ignore", over="ignore"):
+            asym = np.abs(sxy - syx) > 1e-9 * (np.abs(sxx) + np.abs(syy))
+            if (asym & used).any():
+                raise ProtocolError("field 'covs': a covariance is not symmetric")
+            ok = (sxx > 0) & (syy > 0) & (sxx * syy - sxy * sxy > 0)
+        if (used & ~ok).any():
+            raise ProtocolError("field 'covs': a covariance is not positive definite")
         if (self.labels < -1).any():
             raise ProtocolError("field 'labels': labels are -1 or non-negative")
 

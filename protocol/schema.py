@@ -30,10 +30,6 @@ class ArraySpec:
     shape: tuple[int | str, ...]
     finite: bool = True
 
-    @property
-    def np_dtypes(self) -> frozenset[np.dtype]:
-        return frozenset(np.dtype(d) for d in self.dtypes)
-
 
 @dataclass(frozen=True, slots=True)
 class ScalarSpec:
@@ -106,32 +102,27 @@ def _check_scalar(name: str, value: Any, spec: ScalarSpec) -> Any:
 def _check_array(name: str, value: Any, spec: ArraySpec, dims: dict[str, int]) -> np.ndarray:
     if not isinstance(value, np.ndarray):
         raise ProtocolError(f"field {name!r}: expected an array, got {type(value).__name__}")
-    if value.dtype not in _np_dtypes(spec):
-        raise ProtocolError(f"field {name!r}: dtype {value.dtype.str} not in {spec.dtypes}")
-    if value.ndim != len(spec.shape):
+    dtype = value.dtype
+    if dtype.str not in spec.dtypes:
+        raise ProtocolError(f"field {name!r}: dtype {dtype.str} not in {spec.dtypes}")
+    shape = value.shape
+    if len(shape) != len(spec.shape):
         raise ProtocolError(f"field {name!r}: expected {len(spec.shape)} dimensions, got "
-                            f"shape {value.shape}")
-    for axis, (want, got) in enumerate(zip(spec.shape, value.shape, strict=True)):
-        if isinstance(want, int):
+                            f"shape {shape}")
+    for axis, want in enumerate(spec.shape):
+        got = shape[axis]
+        if want.__class__ is int:
             if got != want:
                 raise ProtocolError(f"field {name!r}: axis {axis} has size {got}, expected {want}")
-        elif dims.setdefault(want, got) != got:
+        elif dims.setdefault(want, got) != got:  # type: ignore[arg-type]
             raise ProtocolError(f"field {name!r}: dimension {want} is {got} here but "
-                                f"{dims[want]} elsewhere")
-    if spec.finite and value.dtype.kind == "f" and not np.isfinite(value).all():
+                                f"{dims[want]} elsewhere")  # type: ignore[index]
+    if spec.finite and dtype.kind == "f" and not np.isfinite(value).all():
         raise ProtocolError(f"field {name!r}: contains NaN or infinity")
     return value
 
 
-_DTYPES: dict[tuple[str, ...], frozenset[np.dtype]] = {}
 _FIELDS: dict[type, tuple[tuple[str, ArraySpec | ScalarSpec], ...]] = {}
-
-
-def _np_dtypes(spec: ArraySpec) -> frozenset[np.dtype]:
-    found = _DTYPES.get(spec.dtypes)
-    if found is None:
-        found = _DTYPES[spec.dtypes] = spec.np_dtypes
-    return found
 
 
 def _specs(cls: type) -> tuple[tuple[str, ArraySpec | ScalarSpec], ...]:

@@ -213,3 +213,32 @@ def test_a_neighbour_without_landmarks_changes_nothing_but_weights() -> None:
     assert add_missing_landmarks(mine, [v]) == 0
     np.testing.assert_allclose(mine.means, before.means)
     np.testing.assert_allclose(mine.covs, before.covs)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 3))
+def test_compiled_fusion_and_state_change_give_the_numpy_reference_results(
+        seed: int, neighbours: int) -> None:
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(seed)
+
+    def holey(s: int) -> ParticleSet:
+        ps = random_particles(6, 8, seed=s)
+        ps.labels = np.where(rng.random(ps.labels.shape) < 0.3, -1,
+                             rng.permutation(12)[:8][None, :].repeat(6, 0))
+        return ps
+
+    mine = holey(seed)
+    views = [view_of(mine, holey(seed + 1 + k), 0.2, robot=k + 2) for k in range(neighbours)]
+    reference, compiled = mine.copy(), mine.copy()
+    fuse_landmarks(reference, views, 1.0 - 0.2 * neighbours)
+    fuse_landmarks(compiled, views, 1.0 - 0.2 * neighbours, compiled=True)
+    assert (np.abs(reference.means - mine.means) > 1e-9).any() or not any(
+        ((v.align >= 0) & (mine.labels >= 0)).any() for v in views)
+    np.testing.assert_allclose(compiled.means, reference.means, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(compiled.covs, reference.covs, rtol=1e-12, atol=1e-12)
+    assert state_change(mine, compiled, compiled=True) == state_change(mine, reference)
+    moved = reference.copy()
+    moved.labels[0, 0] = 99
+    assert state_change(reference, moved, compiled=True) == np.inf == state_change(
+        reference, moved)

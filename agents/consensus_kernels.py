@@ -1,0 +1,111 @@
+"""Compiled kernels (numba) for the consensus updates: the landmark fusion in
+information form and the state change, as loops over particles and slots. At a few
+dozen landmarks per particle numpy spends most of its time between operations; these
+do the same arithmetic in one pass. ``agents.consensus`` keeps the numpy functions as
+the reference, which tests compare these against; like ``agents.kernels`` they are
+compiled (or loaded from numba's cache) only when first used.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+from types import SimpleNamespace
+
+import numpy as np
+
+
+@cache
+def compiled() -> SimpleNamespace:
+    """The kernels: ``information``, ``fuse_add``, ``fuse_finish`` and
+    ``landmark_change``."""
+    from numba import njit
+
+    @njit(cache=True)
+    def information(means: np.ndarray, covs: np.ndarray, labels: np.ndarray,
+                    width: int) -> np.ndarray:
+        """Information form (Yxx, Yxy, Yyy, yx, yy) of every used slot (zeros elsewhere).
+
+        means : (N, C, 2);  covs : (N, C, 2, 2);  labels : (N, C)  ->  (N, width, 5)
+        """
+        n = means.shape[0]
+        out = np.zeros((n, width, 5))
+        for i in range(n):
+            for s in range(width):
+                if labels[i, s] < 0:
+                    continue
+                a, b, d = covs[i, s, 0, 0], covs[i, s, 0, 1], covs[i, s, 1, 1]
+                det = a * d - b * b
+                yxx, yxy, yyy = d / det, -b / det, a / det
+                mx, my = means[i, s, 0], means[i, s, 1]
+                out[i, s, 0], out[i, s, 1], out[i, s, 2] = yxx, yxy, yyy
+                out[i, s, 3] = yxx * mx + yxy * my
+                out[i, s, 4] = yxy * mx + yyy * my
+        return out
+
+    @njit(cache=True)
+    def fuse_add(acc: np.ndarray, own: np.ndarray, labels: np.ndarray, means: np.ndarray,
+                 covs: np.ndarray, pair: np.ndarray, align: np.ndarray,
+                 weight: float) -> None:
+        """In place: acc += weight (Y_theirs - Y_own) over our used slots that the
+        paired neighbour particle holds.
+
+        acc, own : (N, W, 5);  labels : (N, C);  means : (N', C', 2);
+        covs : (N', C', 2, 2);  pair : (N,);  align : (N, C)
+        """
+        n, width = acc.shape[0], acc.shape[1]
+        for i in range(n):
+            j = pair[i]
+            for s in range(width):
+                c = align[i, s]
+                if c < 0 or labels[i, s] < 0:
+                    continue
+                a, b, d = covs[j, c, 0, 0], covs[j, c, 0, 1], covs[j, c, 1, 1]
+                det = a * d - b * b
+                yxx, yxy, yyy = d / det, -b / det, a / det
+                mx, my = means[j, c, 0], means[j, c, 1]
+                acc[i, s, 0] += weight * (yxx - own[i, s, 0])
+                acc[i, s, 1] += weight * (yxy - own[i, s, 1])
+                acc[i, s, 2] += weight * (yyy - own[i, s, 2])
+                acc[i, s, 3] += weight * ((yxx * mx + yxy * my) - own[i, s, 3])
+                acc[i, s, 4] += weight * ((yxy * mx + yyy * my) - own[i, s, 4])
+
+    @njit(cache=True)
+    def fuse_finish(acc: np.ndarray, means: np.ndarray, covs: np.ndarray,
+                    labels: np.ndarray) -> None:
+        """In place: each used slot's mean and covariance from its fused information.
+
+        acc : (N, W, 5);  means : (N, C, 2);  covs : (N, C, 2, 2);  labels : (N, C)
+        """
+        n, width = acc.shape[0], acc.shape[1]
+        for i in range(n):
+            for s in range(width):
+                if labels[i, s] < 0:
+                    continue
+                yxx, yxy, yyy, yx, yy = (acc[i, s, 0], acc[i, s, 1], acc[i, s, 2],
+                                         acc[i, s, 3], acc[i, s, 4])
+                det = yxx * yyy - yxy * yxy
+                sxx, sxy, syy = yyy / det, -yxy / det, yxx / det
+                means[i, s, 0] = sxx * yx + sxy * yy
+                means[i, s, 1] = sxy * yx + syy * yy
+                covs[i, s, 0, 0], covs[i, s, 1, 1] = sxx, syy
+                covs[i, s, 0, 1] = covs[i, s, 1, 0] = sxy
+
+    @njit(cache=True)
+    def landmark_change(labels_a: np.ndarray, means_a: np.ndarray, labels_b: np.ndarray,
+                        means_b: np.ndarray, width: int) -> float:
+        """Largest landmark mean change over the first ``width`` slots; infinite when a
+        slot's label differs.  labels_* : (N, C);  means_* : (N, C, 2)
+        """
+        big = 0.0
+        for i in range(labels_a.shape[0]):
+            for s in range(width):
+                if labels_a[i, s] != labels_b[i, s]:
+                    return np.inf
+                if labels_a[i, s] < 0:
+                    continue
+                for k in range(2):
+                    big = max(big, abs(means_b[i, s, k] - means_a[i, s, k]))
+        return big
+
+    return SimpleNamespace(information=information, fuse_add=fuse_add,
+                           fuse_finish=fuse_finish, landmark_change=landmark_change)
