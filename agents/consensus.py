@@ -309,22 +309,22 @@ def posterior_consensus_poses(ps: ParticleSet, views: list[NeighbourView],
 def state_change(before: ParticleSet, after: ParticleSet, compiled: bool = False) -> float:
     """Largest change between two states of the same particles: weights relative to
     uniform (|dw| N), positions and landmark means in metres, headings in radians.
-    Landmarks that appeared count as an infinite change. ``compiled``: the landmark
-    part through ``agents.consensus_kernels``."""
-    n = before.n
-    dw = np.abs(after.weights() - before.weights()).max() * n
-    dp = np.abs(after.poses[:, :2] - before.poses[:, :2]).max()
-    dth = np.abs(wrap_angle(after.poses[:, 2] - before.poses[:, 2])).max()
+    Landmarks that appeared count as an infinite change. ``compiled``: through
+    ``agents.consensus_kernels``."""
     width = max(before.width, after.width)
     lb, la = before.labels[:, :width], after.labels[:, :width]
     if la.shape != lb.shape:
         return float("inf")
     if compiled:
-        dm = consensus_kernels.compiled().landmark_change(before.labels, before.means,
-                                                          after.labels, after.means, width)
-    elif (la != lb).any():
+        return float(consensus_kernels.compiled().state_change(
+            before.log_w, before.poses, before.labels, before.means,
+            after.log_w, after.poses, after.labels, after.means, width))
+    if (la != lb).any():
         return float("inf")
-    else:
-        used = la >= 0
-        dm = np.abs(after.means[:, :width] - before.means[:, :width])[used].max(initial=0.0)
+    n = before.n
+    dw = np.abs(after.weights() - before.weights()).max() * n
+    dp = np.abs(after.poses[:, :2] - before.poses[:, :2]).max()
+    dth = np.abs(wrap_angle(after.poses[:, 2] - before.poses[:, 2])).max()
+    used = la >= 0
+    dm = np.abs(after.means[:, :width] - before.means[:, :width])[used].max(initial=0.0)
     return float(max(dw, dp, dth, dm))

@@ -17,7 +17,7 @@ import numpy as np
 @cache
 def compiled() -> SimpleNamespace:
     """The kernels: ``information``, ``fuse_add``, ``fuse_finish`` and
-    ``landmark_change``."""
+    ``state_change``."""
     from numba import njit
 
     @njit(cache=True)
@@ -91,13 +91,28 @@ def compiled() -> SimpleNamespace:
                 covs[i, s, 0, 1] = covs[i, s, 1, 0] = sxy
 
     @njit(cache=True)
-    def landmark_change(labels_a: np.ndarray, means_a: np.ndarray, labels_b: np.ndarray,
-                        means_b: np.ndarray, width: int) -> float:
-        """Largest landmark mean change over the first ``width`` slots; infinite when a
-        slot's label differs.  labels_* : (N, C);  means_* : (N, C, 2)
+    def _weights(log_w: np.ndarray) -> np.ndarray:
+        top = log_w.max()
+        w = np.exp(log_w - top)
+        return w / w.sum()
+
+    @njit(cache=True)
+    def state_change(log_w_a: np.ndarray, poses_a: np.ndarray, labels_a: np.ndarray,
+                     means_a: np.ndarray, log_w_b: np.ndarray, poses_b: np.ndarray,
+                     labels_b: np.ndarray, means_b: np.ndarray, width: int) -> float:
+        """``agents.consensus.state_change`` from a to b over the first ``width`` slots
+        (both sets hold at least that many).
+
+        log_w_* : (N,);  poses_* : (N, 3);  labels_* : (N, C);  means_* : (N, C, 2)
         """
+        n = log_w_a.shape[0]
+        wa, wb = _weights(log_w_a), _weights(log_w_b)
         big = 0.0
-        for i in range(labels_a.shape[0]):
+        for i in range(n):
+            big = max(big, abs(wb[i] - wa[i]) * n, abs(poses_b[i, 0] - poses_a[i, 0]),
+                      abs(poses_b[i, 1] - poses_a[i, 1]))
+            dth = (poses_b[i, 2] - poses_a[i, 2] + np.pi) % (2.0 * np.pi) - np.pi
+            big = max(big, abs(dth))
             for s in range(width):
                 if labels_a[i, s] != labels_b[i, s]:
                     return np.inf
@@ -108,4 +123,4 @@ def compiled() -> SimpleNamespace:
         return big
 
     return SimpleNamespace(information=information, fuse_add=fuse_add,
-                           fuse_finish=fuse_finish, landmark_change=landmark_change)
+                           fuse_finish=fuse_finish, state_change=state_change)

@@ -237,7 +237,13 @@ def test_compiled_fusion_and_state_change_give_the_numpy_reference_results(
         ((v.align >= 0) & (mine.labels >= 0)).any() for v in views)
     np.testing.assert_allclose(compiled.means, reference.means, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(compiled.covs, reference.covs, rtol=1e-12, atol=1e-12)
-    assert state_change(mine, compiled, compiled=True) == state_change(mine, reference)
+    assert state_change(mine, compiled, compiled=True) == pytest.approx(
+        state_change(mine, reference), rel=1e-9)
+    reweighed = reference.copy()
+    reweighed.log_w = rng.normal(0.0, 1.0, reweighed.n)
+    reweighed.poses[:, 2] += rng.normal(0.0, 3.0, reweighed.n)
+    assert state_change(reference, reweighed, compiled=True) == pytest.approx(
+        state_change(reference, reweighed), rel=1e-9)
     moved = reference.copy()
     moved.labels[0, 0] = 99
     assert state_change(reference, moved, compiled=True) == np.inf == state_change(
