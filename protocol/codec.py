@@ -12,6 +12,7 @@ types, shapes or dtypes, non-finite numbers.
 from __future__ import annotations
 
 from dataclasses import MISSING, dataclass, fields
+from functools import cache
 from typing import Any
 
 import msgpack
@@ -40,29 +41,41 @@ def encode(msg: Message) -> bytes:
     return msgpack.packb(body, use_bin_type=True)
 
 
+_NP_DTYPES = {d: np.dtype(d) for d in WIRE_DTYPES}
+
+
 def _unpack_array(name: str, raw: Any) -> np.ndarray:
     if not (isinstance(raw, list) and len(raw) == 3):
         raise ProtocolError(f"field {name!r}: expected [dtype, shape, bytes]")
     dtype, shape, data = raw
-    if not isinstance(dtype, str) or dtype not in WIRE_DTYPES:
+    dt = _NP_DTYPES.get(dtype) if isinstance(dtype, str) else None
+    if dt is None:
         raise ProtocolError(f"field {name!r}: dtype {dtype!r} not allowed")
-    if not (isinstance(shape, list) and len(shape) <= 8
-            and all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)):
+    if not isinstance(shape, list) or len(shape) > 8:
         raise ProtocolError(f"field {name!r}: bad shape {shape!r}")
-    if not isinstance(data, bytes):
-        raise ProtocolError(f"field {name!r}: data is not bytes")
     count = 1
     for n in shape:
+        if n.__class__ is not int or n < 0:  # bool is not int here
+            raise ProtocolError(f"field {name!r}: bad shape {shape!r}")
         count *= n
         if count > _MAX_ELEMENTS:
             raise ProtocolError(f"field {name!r}: array too large")
-    dt = np.dtype(dtype)
+    if not isinstance(data, bytes):
+        raise ProtocolError(f"field {name!r}: data is not bytes")
     if len(data) != count * dt.itemsize:
         raise ProtocolError(f"field {name!r}: {len(data)} bytes for shape {shape} of {dtype}")
     arr = np.frombuffer(data, dtype=dt).reshape(shape)
     if dt.kind == "b" and arr.size and arr.view(np.uint8).max() > 1:
         raise ProtocolError(f"field {name!r}: booleans must be 0 or 1")
     return arr
+
+
+@cache
+def _layout(cls: type) -> dict[str, tuple[bool, bool]]:
+    """Each field of a message class: whether it is an array, whether it is required."""
+    return {f.name: (isinstance(f.metadata["spec"], ArraySpec),
+                     f.default is MISSING and f.default_factory is MISSING)
+            for f in fields(cls)}
 
 
 def decode(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD_BYTES,
@@ -91,21 +104,18 @@ def decode(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD
         raise ProtocolError(f"unknown message kind {kind!r}")
     if expect is not None and cls is not expect:
         raise ProtocolError(f"unexpected message kind {kind!r}")
-    names = {f.name: f for f in fields(cls)}
-    extra = set(body) - set(names)
+    layout = _layout(cls)
+    extra = body.keys() - layout.keys()
     if extra:
         raise ProtocolError(f"unknown field {sorted(map(str, extra))[0]!r} in {kind}")
-    missing = [n for n, f in names.items()
-               if n not in body and f.default is MISSING and f.default_factory is MISSING]
-    if missing:
-        raise ProtocolError(f"missing field {missing[0]!r} in {kind}")
     kwargs: dict[str, Any] = {}
-    for name, f in names.items():
+    for name, (is_array, required) in layout.items():
         if name not in body:
+            if required:
+                raise ProtocolError(f"missing field {name!r} in {kind}")
             continue
         raw = body[name]
-        kwargs[name] = _unpack_array(name, raw) if isinstance(f.metadata["spec"], ArraySpec) \
-            else raw
+        kwargs[name] = _unpack_array(name, raw) if is_array else raw
     try:
         return cls(**kwargs)
     except ProtocolError:
