@@ -582,7 +582,7 @@ class Agent:
                 and np.array_equal(cached[1], theirs)):
             align = cached[2]
         else:
-            align = align_labels(self.ps.labels, theirs)
+            align = align_labels(self.ps.labels, theirs, self.params.kernels)
             step.aligned[m.sender] = (self.ps.labels.copy(), theirs, align)
         found = self._detection_of(m.det_ids, m.det, m.det_has_heading, self.robot)
         pose_of_me = pose_of_me_cov = None
@@ -598,9 +598,9 @@ class Agent:
                 pose_of_me[:, 2] = self.ps.poses[:, 2]
                 pose_of_me_cov[2, :] = pose_of_me_cov[:, 2] = 0.0
                 pose_of_me_cov[2, 2] = UNKNOWN_VARIANCE
-        return NeighbourView(m.sender, weight, m.log_w, m.poses, m.means.astype(float),
-                             m.covs.astype(float), labels, m.counts, pair, align, pose_of_me,
-                             pose_of_me_cov)
+        return NeighbourView(m.sender, weight, m.log_w, m.poses, np.asarray(m.means, float),
+                             np.asarray(m.covs, float), labels, m.counts, pair, align,
+                             pose_of_me, pose_of_me_cov)
 
     # --- the end of a timestep ----------------------------------------------------------
 

@@ -69,12 +69,15 @@ def rank_pairing(log_w_mine: np.ndarray, log_w_theirs: np.ndarray) -> np.ndarray
     return pair
 
 
-def align_labels(labels: np.ndarray, other: np.ndarray) -> np.ndarray:
+def align_labels(labels: np.ndarray, other: np.ndarray, compiled: bool = False) -> np.ndarray:
     """For each slot of each particle, the slot of the matching row of ``other`` with
-    the same label, or -1.
+    the same label, or -1 (labels are unique within a row). ``compiled``: through
+    ``agents.consensus_kernels``.
 
     labels : shape (N, C);  other : shape (N, C')  ->  int array, shape (N, C)
     """
+    if compiled:
+        return consensus_kernels.compiled().align_labels(labels, other)
     n, c = labels.shape
     out = np.full((n, c), -1, dtype=np.intp)
     va, vb = labels >= 0, other >= 0

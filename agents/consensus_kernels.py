@@ -16,8 +16,8 @@ import numpy as np
 
 @cache
 def compiled() -> SimpleNamespace:
-    """The kernels: ``information``, ``fuse_add``, ``fuse_finish`` and
-    ``state_change``."""
+    """The kernels: ``align_labels``, ``information``, ``fuse_add``,
+    ``fuse_finish`` and ``state_change``."""
     from numba import njit
 
     @njit(cache=True)
@@ -122,5 +122,25 @@ def compiled() -> SimpleNamespace:
                     big = max(big, abs(means_b[i, s, k] - means_a[i, s, k]))
         return big
 
-    return SimpleNamespace(information=information, fuse_add=fuse_add,
+    @njit(cache=True)
+    def align_labels(labels: np.ndarray, other: np.ndarray) -> np.ndarray:
+        """``agents.consensus.align_labels``: per row, a binary search of each label
+        among the other row's sorted labels.  labels : (N, C);  other : (N, C')
+        ->  (N, C)
+        """
+        n, c = labels.shape
+        out = np.full((n, c), -1, dtype=np.intp)
+        for i in range(n):
+            order = np.argsort(other[i])
+            keys = other[i][order]
+            for s in range(c):
+                lab = labels[i, s]
+                if lab < 0:
+                    continue
+                k = np.searchsorted(keys, lab)
+                if k < keys.shape[0] and keys[k] == lab:
+                    out[i, s] = order[k]
+        return out
+
+    return SimpleNamespace(align_labels=align_labels, information=information, fuse_add=fuse_add,
                            fuse_finish=fuse_finish, state_change=state_change)

@@ -74,12 +74,16 @@ def test_rank_pairing_pairs_by_weight_order() -> None:
     assert rank_pairing(np.zeros(4), np.log(np.array([0.2, 0.8]))).tolist() == [1, 1, 0, 0]
 
 
-def test_align_labels_matches_a_naive_search() -> None:
+@pytest.mark.parametrize("compiled", [False, True])
+def test_align_labels_matches_a_naive_search(compiled: bool) -> None:
+    if compiled:
+        pytest.importorskip("numba")
     rng = np.random.default_rng(7)
     a = rng.choice(np.r_[-1, np.arange(30)], (6, 12))
     b = rng.choice(np.r_[-1, np.arange(30)], (6, 9))
     a, b = [np.where(duplicate_slots(x), -1, x) for x in (a, b)]
-    got = align_labels(a, b)
+    got = align_labels(a, b, compiled)
+    assert (got >= 0).sum() > 5
     for i in range(6):
         for c in range(12):
             hits = np.nonzero((b[i] == a[i, c]) & (a[i, c] >= 0))[0]
