@@ -39,7 +39,7 @@ class FilterParams:
     resample_ess: float
     resampler: Callable[[np.ndarray, np.random.Generator], np.ndarray]
     proposal: str = "fastslam1"  # or "fastslam2"
-    kernels: bool = kernels.AVAILABLE  # compiled loops where they apply (known 1.0, fusion)
+    kernels: bool = kernels.AVAILABLE  # compiled loops where they apply (1.0, fusion)
 
     @classmethod
     def from_config(cls, cfg: AgentConfig) -> FilterParams:
@@ -305,6 +305,13 @@ def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams,
         return Association(slot, np.ones((n, z_count), bool), cols,
                            np.zeros((n, cols.size), bool))
     valid = near_range[:, cols]  # (N, W)
+    if p.kernels and pose_cov is None:
+        slot, best_score, min_d2, near = kernels.compiled().gate_unknown_kernel(
+            ps.poses, ps.means, ps.covs, cols, valid, obs, p.R[0, 0], p.R[0, 1], p.R[1, 1],
+            p.gate_known, p.gate_new)
+        chosen = slot >= 0
+        return Association(_unique_per_particle(slot, best_score),
+                           ~chosen & (min_d2 > p.gate_new), cols, near)
     zhat, H, S = observation_model(ps.poses[:, None, :], ps.means[:, cols], ps.covs[:, cols],
                                    p.R)
     s00, s01, s11 = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]

@@ -1,6 +1,7 @@
-"""Compiled kernels (numba) for the FastSLAM 1.0 timestep with known association: the
-motion sampling and the per-particle EKF updates as plain loops, which numpy cannot run
-fast at a few dozen landmarks per particle. The numpy functions of ``agents.fastslam``
+"""Compiled kernels (numba) for the FastSLAM 1.0 timestep: with known association the
+motion sampling and the per-particle EKF updates, with unknown association the gating
+of every observation against every candidate landmark; plain loops, which numpy cannot
+run fast at a few dozen landmarks per particle. The numpy functions of ``agents.fastslam``
 stay the reference; tests compare the two. Without numba, ``AVAILABLE`` is False and the
 filter uses numpy. numba is imported, and the kernels compiled (or loaded from its
 cache), only when a filter first needs them: processes that never do start faster.
@@ -20,7 +21,8 @@ AVAILABLE = importlib.util.find_spec("numba") is not None
 
 @cache
 def compiled() -> SimpleNamespace:
-    """The kernels, compiled: ``predict_kernel`` and ``update_known_kernel``."""
+    """The kernels, compiled: ``predict_kernel``, ``update_known_kernel`` and
+    ``gate_unknown_kernel``."""
     from numba import njit
 
     @njit(cache=True)
@@ -31,6 +33,11 @@ def compiled() -> SimpleNamespace:
         while a < -math.pi:
             a += 2.0 * math.pi
         return a
+
+    @njit(cache=True)
+    def _wrap_mod(a: float) -> float:
+        """To [-pi, pi) as ``se2.wrap_angle`` computes it (a floored modulo)."""
+        return (a + math.pi) % (2.0 * math.pi) - math.pi
 
     @njit(cache=True, fastmath=True)
     def predict_kernel(poses: np.ndarray, dts: np.ndarray, controls: np.ndarray,
@@ -146,5 +153,59 @@ def compiled() -> SimpleNamespace:
             sq += w * w
         return missing, 1.0 / sq
 
+    @njit(cache=True)
+    def gate_unknown_kernel(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
+                            cols: np.ndarray, valid: np.ndarray, obs: np.ndarray,
+                            r00: float, r01: float, r11: float, gate_known: float,
+                            gate_new: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                      np.ndarray]:
+        """The gating of ``fastslam.associate_unknown`` (FastSLAM 1.0): per particle and
+        observation, the maximum-likelihood candidate below ``gate_known`` and its score
+        (d2 + log|S|), the smallest Mahalanobis distance, and which candidates lie
+        within ``gate_new`` of some observation.
+
+        poses : (N, 3);  means : (N, C, 2);  covs : (N, C, 2, 2);  cols : (W,) slots;
+        valid : (N, W);  obs : (Z, 2)  ->  best slot (N, Z) (-1: none), its score
+        (N, Z), min d2 (N, Z), near (N, W)
+        """
+        n, w_count, z_count = poses.shape[0], cols.shape[0], obs.shape[0]
+        slot = np.full((n, z_count), -1, dtype=np.int64)
+        best = np.full((n, z_count), np.inf)
+        min_d2 = np.full((n, z_count), np.inf)
+        near = np.zeros((n, w_count), dtype=np.bool_)
+        for i in range(n):
+            px, py, pth = poses[i, 0], poses[i, 1], poses[i, 2]
+            for k in range(w_count):
+                if not valid[i, k]:
+                    continue
+                c = cols[k]
+                dx, dy = means[i, c, 0] - px, means[i, c, 1] - py
+                q = max(dx * dx + dy * dy, 1e-9)
+                r = math.sqrt(q)
+                bearing = _wrap_mod(math.atan2(dy, dx) - pth)
+                a, b, c_, d = dx / r, dy / r, -dy / q, dx / q
+                sxx, sxy, syy = covs[i, c, 0, 0], covs[i, c, 0, 1], covs[i, c, 1, 1]
+                u0, u1 = a * sxx + b * sxy, a * sxy + b * syy
+                w0, w1 = c_ * sxx + d * sxy, c_ * sxy + d * syy
+                s00 = u0 * a + u1 * b + r00
+                s01 = u0 * c_ + u1 * d + r01
+                s11 = w0 * c_ + w1 * d + r11
+                det = s00 * s11 - s01 * s01
+                log_det = math.log(det)
+                for j in range(z_count):
+                    nu_r = obs[j, 0] - r
+                    nu_b = _wrap_mod(obs[j, 1] - bearing)
+                    d2 = ((s11 / det) * nu_r * nu_r - (2 * s01 / det) * nu_r * nu_b
+                          + (s00 / det) * nu_b * nu_b)
+                    if d2 < min_d2[i, j]:
+                        min_d2[i, j] = d2
+                    if d2 < gate_new:
+                        near[i, k] = True
+                    if d2 < gate_known and d2 + log_det < best[i, j]:
+                        best[i, j] = d2 + log_det
+                        slot[i, j] = c
+        return slot, best, min_d2, near
+
     return SimpleNamespace(predict_kernel=predict_kernel,
-                           update_known_kernel=update_known_kernel)
+                           update_known_kernel=update_known_kernel,
+                           gate_unknown_kernel=gate_unknown_kernel)

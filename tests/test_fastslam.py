@@ -18,6 +18,7 @@ from agents.fastslam import (
     predict_moments,
     resample_if_needed,
     slam_step,
+    update_map,
 )
 from agents.linalg import inv2
 from agents.particles import ParticleSet, find_slots, mint_labels
@@ -301,3 +302,34 @@ def test_compiled_kernels_give_the_numpy_reference_results(model: str) -> None:
         np.testing.assert_allclose(a.poses, b.poses, atol=1e-6)
         np.testing.assert_allclose(a.means, b.means, atol=1e-6)
         np.testing.assert_allclose(a.covs, b.covs, atol=1e-6)
+
+
+def test_compiled_unknown_gating_gives_the_numpy_reference_association() -> None:
+    """The compiled gating of unknown association against the numpy one, at every
+    timestep of a run (advanced with numpy): the same slots, new landmarks and
+    near-candidates."""
+    from agents import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    sc = parse_scenario(scenario_text(robots=1, steps=80, method="single",
+                                      association="unknown"), "u.toml")
+    world = World(sc, "t")
+    compiled = FilterParams.from_config(replace(world.agent_config(1), particles=30))
+    assert compiled.kernels and not compiled.known
+    numpy_only = replace(compiled, kernels=False)
+    ps, rng = ParticleSet.empty(30), np.random.default_rng(5)
+    associated = 0
+    while (ws := world.step()) is not None:
+        m = ws.sensor[1]
+        ps.poses = predict(ps.poses, m.dts, m.controls, numpy_only, rng)
+        a = associate_unknown(ps, m.obs, compiled)
+        b = associate_unknown(ps, m.obs, numpy_only)
+        np.testing.assert_array_equal(a.slot, b.slot)
+        np.testing.assert_array_equal(a.new, b.new)
+        np.testing.assert_array_equal(a.cols, b.cols)
+        np.testing.assert_array_equal(a.near, b.near)
+        associated += int((a.slot >= 0).sum())
+        update_map(ps, b, m.obs, m.obs_ids, numpy_only, 1, m.t, weigh=True)
+        resample_if_needed(ps, numpy_only, rng)
+    assert associated > 100
