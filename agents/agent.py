@@ -203,7 +203,7 @@ class Agent:
         self._compute_s = 0.0
         self._mark = 0.0
         self.left: set[int] = set()
-        self._codec = CompactCodec(config.robot)
+        self._codec = CompactCodec(config.robot, self.params.kernels)
 
     @property
     def deadline(self) -> float | None:

@@ -59,9 +59,9 @@ def _index_dtype(size: int) -> type:
     return np.int16 if size < np.iinfo(np.int16).max else np.int32
 
 
-def encode(ps: ParticleSet, base: ParticleSet | None) -> Landmarks:
+def encode(ps: ParticleSet, base: ParticleSet | None, compiled: bool = False) -> Landmarks:
     """The landmarks of ``ps`` against ``base`` (None: a full set). ``ps.origin`` gives
-    each particle's row in the base.
+    each particle's row in the base. ``compiled``: labels aligned by the compiled kernel.
 
     ps : N particles, C slots;  base : N_b particles (the receivers' rebuilt state)
     """
@@ -76,7 +76,7 @@ def encode(ps: ParticleSet, base: ParticleSet | None) -> Landmarks:
     else:
         ancestry = ps.origin.astype(np.int32)
         base_labels = base.labels[ancestry]
-        align = align_labels(ps.labels, base_labels)  # our slot -> slot of the base row
+        align = align_labels(ps.labels, base_labels, compiled)  # our slot -> base row's
         slot = np.maximum(align, 0)
         b_means, b_covs, b_counts = _wire_values(base)
         b_means, b_covs = b_means[ancestry[:, None], slot], b_covs[ancestry[:, None], slot]
@@ -101,7 +101,8 @@ def encode(ps: ParticleSet, base: ParticleSet | None) -> Landmarks:
         rem_rows=np.bincount(r_p, minlength=n).astype(np.int32), rem_label=idx[e_p.size:])
 
 
-def _slots_of(ps: ParticleSet, rows: np.ndarray, labels: np.ndarray) -> np.ndarray:
+def _slots_of(ps: ParticleSet, rows: np.ndarray, labels: np.ndarray,
+              compiled: bool) -> np.ndarray:
     """The slot holding ``labels[j]`` in particle ``rows[j]`` (-1: none); ``rows``
     ascending. rows, labels : shape (K,)  ->  shape (K,)"""
     if rows.size == 0 or ps.capacity == 0:
@@ -114,11 +115,11 @@ def _slots_of(ps: ParticleSet, rows: np.ndarray, labels: np.ndarray) -> np.ndarr
     col = np.arange(rows.size) - first[rows]
     padded = np.full((ps.n, int(counts.max())), EMPTY, dtype=np.int64)
     padded[rows, col] = labels
-    return align_labels(padded, ps.labels)[rows, col]
+    return align_labels(padded, ps.labels, compiled)[rows, col]
 
 
 def decode(log_w: np.ndarray, poses: np.ndarray, lm: Landmarks,
-           base: ParticleSet | None) -> ParticleSet:
+           base: ParticleSet | None, compiled: bool = False) -> ParticleSet:
     """The particle set a compact message describes, rebuilt on ``base`` (None for a
     full set). Raises ValueError if the message needs a base row the base lacks."""
     n = log_w.shape[0]
@@ -133,7 +134,7 @@ def decode(log_w: np.ndarray, poses: np.ndarray, lm: Landmarks,
     ps.log_w, ps.poses = np.array(log_w, dtype=float), np.array(poses, dtype=float)
     table = lm.label_table
     r_rows = np.repeat(np.arange(n), lm.rem_rows)
-    gone = _slots_of(ps, r_rows, table[lm.rem_label.astype(np.intp)])
+    gone = _slots_of(ps, r_rows, table[lm.rem_label.astype(np.intp)], compiled)
     mask = np.zeros(ps.labels.shape, dtype=bool)
     mask[r_rows[gone >= 0], gone[gone >= 0]] = True
     ps.delete(mask)
@@ -143,7 +144,7 @@ def decode(log_w: np.ndarray, poses: np.ndarray, lm: Landmarks,
     c = lm.ent_covs.astype(np.float64)
     covs = np.stack([np.stack([c[:, 0], c[:, 1]], -1), np.stack([c[:, 1], c[:, 2]], -1)], -2)
     counts = lm.ent_counts.astype(np.int16)
-    slot = _slots_of(ps, e_rows, labels)
+    slot = _slots_of(ps, e_rows, labels, compiled)
     hit = slot >= 0
     ps.means[e_rows[hit], slot[hit]] = means[hit]
     ps.covs[e_rows[hit], slot[hit]] = covs[hit]
@@ -168,8 +169,9 @@ class CompactCodec:
 
     KEEP = 4  # states kept per sender: bases are never older than a few iterations
 
-    def __init__(self, robot: int) -> None:
+    def __init__(self, robot: int, compiled: bool = False) -> None:
         self.robot = robot
+        self.compiled = compiled  # align labels through the compiled kernel
         self._sent: OrderedDict[Key, ParticleSet] = OrderedDict()
         self._held: dict[int, OrderedDict[Key, ParticleSet]] = {}
         self._acked: dict[int, set[Key]] = {}
@@ -189,7 +191,7 @@ class CompactCodec:
             common &= self._acked.get(j, set())
         key = max(common) if common else None
         prior = self._sent[key] if key is not None else None
-        lm = encode(ps, prior)
+        lm = encode(ps, prior, self.compiled)
         acks = [(j, t, it) for j, store in sorted(self._held.items()) for t, it in store]
         a = np.array(acks, dtype=np.int32).reshape(-1, 3)
         msg = ConsensusCompact(
@@ -201,7 +203,7 @@ class CompactCodec:
             frame_to=base.frame_to, frame_T=base.frame_T,
             acks_from=a[:, 0].copy(), acks_t=a[:, 1].copy(), acks_it=a[:, 2].copy())
         self._keep(self._sent, (base.t, base.iteration),
-                   decode(base.log_w, base.poses, lm, prior))
+                   decode(base.log_w, base.poses, lm, prior, self.compiled))
         ps.mark()
         return msg
 
@@ -219,7 +221,7 @@ class CompactCodec:
                 raise ProtocolError(f"delta on ({msg.base_t}, {msg.base_iteration}), a state "
                                     "not held")
         try:
-            ps = decode(msg.log_w, msg.poses, landmarks_of(msg), prior)
+            ps = decode(msg.log_w, msg.poses, landmarks_of(msg), prior, self.compiled)
         except ValueError as err:
             raise ProtocolError(f"bad delta: {err}") from None
         self._keep(store, (msg.t, msg.iteration), ps)
