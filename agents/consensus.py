@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents import consensus_kernels
+from agents import kernels
 from agents.linalg import inv2, logsumexp, mahalanobis2
 from agents.particles import ParticleSet
 from agents.se2 import mean_pose, wrap_angle
@@ -72,12 +72,12 @@ def rank_pairing(log_w_mine: np.ndarray, log_w_theirs: np.ndarray) -> np.ndarray
 def align_labels(labels: np.ndarray, other: np.ndarray, compiled: bool = False) -> np.ndarray:
     """For each slot of each particle, the slot of the matching row of ``other`` with
     the same label, or -1 (labels are unique within a row). ``compiled``: through
-    ``agents.consensus_kernels``.
+    ``agents.fusion_kernels``.
 
     labels : shape (N, C);  other : shape (N, C')  ->  int array, shape (N, C)
     """
     if compiled:
-        return consensus_kernels.compiled().align_labels(labels, other)
+        return kernels.fusion().align_labels(labels, other)
     n, c = labels.shape
     out = np.full((n, c), -1, dtype=np.intp)
     va, vb = labels >= 0, other >= 0
@@ -124,7 +124,7 @@ def fuse_landmarks(ps: ParticleSet, views: list[NeighbourView], self_weight: flo
                    compiled: bool = False) -> None:
     """Average each of our landmarks with the neighbours' estimates of it in information
     form; a neighbour lacking it contributes our own estimate (its weight stays home).
-    ``compiled``: through the kernels of ``agents.consensus_kernels`` (same arithmetic).
+    ``compiled``: through the kernels of ``agents.fusion_kernels`` (same arithmetic).
 
     Y = sum_j w_j Sigma_j^-1,  y = sum_j w_j Sigma_j^-1 mu_j,  Sigma = Y^-1, mu = Sigma y
     """
@@ -132,7 +132,7 @@ def fuse_landmarks(ps: ParticleSet, views: list[NeighbourView], self_weight: flo
     if width == 0 or not views:
         return
     if compiled:
-        k = consensus_kernels.compiled()
+        k = kernels.fusion()
         own_info = k.information(ps.means, ps.covs, ps.labels, width)
         acc_info = own_info.copy()
         for v in views:
@@ -313,13 +313,13 @@ def state_change(before: ParticleSet, after: ParticleSet, compiled: bool = False
     """Largest change between two states of the same particles: weights relative to
     uniform (|dw| N), positions and landmark means in metres, headings in radians.
     Landmarks that appeared count as an infinite change. ``compiled``: through
-    ``agents.consensus_kernels``."""
+    ``agents.fusion_kernels``."""
     width = max(before.width, after.width)
     lb, la = before.labels[:, :width], after.labels[:, :width]
     if la.shape != lb.shape:
         return float("inf")
     if compiled:
-        return float(consensus_kernels.compiled().state_change(
+        return float(kernels.fusion().state_change(
             before.log_w, before.poses, before.labels, before.means,
             after.log_w, after.poses, after.labels, after.means, width))
     if (la != lb).any():

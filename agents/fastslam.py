@@ -306,7 +306,7 @@ def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams,
                            np.zeros((n, cols.size), bool))
     valid = near_range[:, cols]  # (N, W)
     if p.kernels and pose_cov is None:
-        slot, best_score, min_d2, near = kernels.compiled().gate_unknown_kernel(
+        slot, best_score, min_d2, near = kernels.slam().gate_unknown(
             ps.poses, ps.means, ps.covs, cols, valid, obs, p.R[0, 0], p.R[0, 1], p.R[1, 1],
             p.gate_known, p.gate_new)
         chosen = slot >= 0
@@ -523,10 +523,10 @@ def _compiled_known_step(ps: ParticleSet, dts: np.ndarray, controls: np.ndarray,
     ``resample_if_needed``."""
     if dts.shape[0]:
         noise = rng.standard_normal((ps.n, dts.shape[0], 2), dtype=np.float32)  # as predict
-        kernels.compiled().predict_kernel(ps.poses, dts, controls, noise, p.sigma_v, p.sigma_turn,
+        kernels.slam().predict(ps.poses, dts, controls, noise, p.sigma_v, p.sigma_turn,
                                p.wheelbase, p.motion_model == "bicycle")
     ids = obs_ids.astype(np.int64)
-    missing, ess = kernels.compiled().update_known_kernel(
+    missing, ess = kernels.slam().update_known(
         ps.poses, ps.means, ps.covs, ps.labels, ps.log_w, ps.capacity, obs, ids,
         p.R[0, 0], p.R[0, 1], p.R[1, 1])
     new_n, new_z = np.nonzero(missing)

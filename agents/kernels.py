@@ -1,211 +1,62 @@
-"""Compiled kernels (numba) for the FastSLAM 1.0 timestep: with known association the
-motion sampling and the per-particle EKF updates, with unknown association the gating
-of every observation against every candidate landmark; plain loops, which numpy cannot
-run fast at a few dozen landmarks per particle. The numpy functions of ``agents.fastslam``
-stay the reference; tests compare the two. Without numba, ``AVAILABLE`` is False and the
-filter uses numpy. numba is imported, and the kernels compiled (or loaded from its
-cache), only when a filter first needs them: processes that never do start faster.
+"""Where the compiled kernels (numba) come from: ``slam()`` gives the FastSLAM 1.0
+kernels (``agents.filter_kernels``), ``fusion()`` the consensus ones
+(``agents.fusion_kernels``). numba is imported only when one is first asked for, so
+processes that never use them start faster; ``warm_up()`` loads them from numba's
+cache (compiling them the first time on a machine) before a process joins a run. Without
+numba, ``AVAILABLE`` is False and everything runs through the numpy reference
+functions.
 """
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
-import math
-from functools import cache
-from types import SimpleNamespace
+from types import ModuleType
 
 import numpy as np
 
 AVAILABLE = importlib.util.find_spec("numba") is not None
 
 
-@cache
-def compiled() -> SimpleNamespace:
-    """The kernels, compiled: ``predict_kernel``, ``update_known_kernel`` and
-    ``gate_unknown_kernel``."""
-    from numba import njit
+def slam() -> ModuleType:
+    """``agents.filter_kernels``: ``predict``, ``update_known``, ``gate_unknown``."""
+    return importlib.import_module("agents.filter_kernels")
 
-    @njit(cache=True)
-    def _wrap(a: float) -> float:
-        """To [-pi, pi); a loop, as angles here are at most a few turns off."""
-        while a >= math.pi:
-            a -= 2.0 * math.pi
-        while a < -math.pi:
-            a += 2.0 * math.pi
-        return a
 
-    @njit(cache=True)
-    def _wrap_mod(a: float) -> float:
-        """To [-pi, pi) as ``se2.wrap_angle`` computes it (a floored modulo)."""
-        return (a + math.pi) % (2.0 * math.pi) - math.pi
+def fusion() -> ModuleType:
+    """``agents.fusion_kernels``: ``align_labels``, ``information``, ``fuse_add``,
+    ``fuse_finish``, ``state_change``."""
+    return importlib.import_module("agents.fusion_kernels")
 
-    @njit(cache=True, fastmath=True)
-    def predict_kernel(poses: np.ndarray, dts: np.ndarray, controls: np.ndarray,
-                       noise: np.ndarray, sigma_v: float, sigma_turn: float,
-                       wheelbase: float, bicycle: bool) -> None:
-        """In place: each particle through every control step with its noise draw
-        (the same model as ``fastslam.integrate``).
 
-        poses : (N, 3);  dts : (S,);  controls : (S, 2);  noise : (N, S, 2) standard normal
-        """
-        for i in range(poses.shape[0]):
-            x, y, th = poses[i, 0], poses[i, 1], poses[i, 2]
-            for s in range(dts.shape[0]):
-                v = controls[s, 0] + sigma_v * noise[i, s, 0]
-                g = controls[s, 1] + sigma_turn * noise[i, s, 1]
-                step = v * dts[s]
-                if bicycle:
-                    x += step * math.cos(th + g)
-                    y += step * math.sin(th + g)
-                    th += step * math.sin(g) / wheelbase
-                else:
-                    x += step * math.cos(th)
-                    y += step * math.sin(th)
-                    th += g * dts[s]
-            poses[i, 0], poses[i, 1], poses[i, 2] = x, y, _wrap(th)
+def readonly(a: np.ndarray) -> np.ndarray:
+    """A read-only copy, as arrays decoded from a message are (numba types them apart)."""
+    out = a.copy()
+    out.flags.writeable = False
+    return out
 
-    @njit(cache=True, fastmath=True)
-    def update_known_kernel(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
-                            labels: np.ndarray, log_w: np.ndarray,
-                            width: int, obs: np.ndarray, ids: np.ndarray,
-                            r00: float, r01: float, r11: float) -> tuple[np.ndarray, float]:
-        """In place: per particle and observation, the EKF update (Joseph form) of the
-        landmark labelled with the observation's id and the log-likelihood (14) added
-        to the weight; then the weights are normalised. Returns which (particle,
-        observation) found no landmark, and the effective sample size.
 
-        poses : (N, 3);  means : (N, C, 2);  covs : (N, C, 2, 2);  labels : (N, C)
-        log_w : (N,);  obs : (Z, 2);  ids : (Z,)  ->  bool (N, Z), float
-        """
-        n, z_count = poses.shape[0], obs.shape[0]
-        missing = np.zeros((n, z_count), dtype=np.bool_)
-        log2pi2 = 2.0 * math.log(2.0 * math.pi)
-        # Particles that share an ancestor keep a landmark in the same slot: try the
-        # slot the previous particle used before searching.
-        guess = np.zeros(z_count, dtype=np.int64)
-        for i in range(n):
-            px, py, pth = poses[i, 0], poses[i, 1], poses[i, 2]
-            quad, dets = 0.0, 1.0  # sum of Mahalanobis terms; product of det S (one log)
-            for j in range(z_count):
-                slot = guess[j]
-                if slot >= width or labels[i, slot] != ids[j]:
-                    slot = -1
-                    for c in range(width):
-                        if labels[i, c] == ids[j]:
-                            slot = c
-                            break
-                if slot < 0:
-                    missing[i, j] = True
-                    continue
-                guess[j] = slot
-                dx, dy = means[i, slot, 0] - px, means[i, slot, 1] - py
-                q = max(dx * dx + dy * dy, 1e-9)
-                r = math.sqrt(q)
-                a, b, c_, d = dx / r, dy / r, -dy / q, dx / q  # H
-                sxx, sxy, syy = covs[i, slot, 0, 0], covs[i, slot, 0, 1], covs[i, slot, 1, 1]
-                u0, u1 = a * sxx + b * sxy, a * sxy + b * syy  # H Sigma
-                w0, w1 = c_ * sxx + d * sxy, c_ * sxy + d * syy
-                s00 = u0 * a + u1 * b + r00
-                s01 = u0 * c_ + u1 * d + r01
-                s11 = w0 * c_ + w1 * d + r11
-                det = s00 * s11 - s01 * s01
-                i00, i01, i11 = s11 / det, -s01 / det, s00 / det
-                nu_r = obs[j, 0] - r
-                nu_b = _wrap(obs[j, 1] - _wrap(math.atan2(dy, dx) - pth))
-                # K = Sigma H^T S^-1; Sigma H^T = (H Sigma)^T
-                k00 = u0 * i00 + w0 * i01
-                k01 = u0 * i01 + w0 * i11
-                k10 = u1 * i00 + w1 * i01
-                k11 = u1 * i01 + w1 * i11
-                means[i, slot, 0] += k00 * nu_r + k01 * nu_b
-                means[i, slot, 1] += k10 * nu_r + k11 * nu_b
-                # Joseph form: (I - K H) Sigma (I - K H)^T + K R K^T
-                a00 = 1.0 - (k00 * a + k01 * c_)
-                a01 = -(k00 * b + k01 * d)
-                a10 = -(k10 * a + k11 * c_)
-                a11 = 1.0 - (k10 * b + k11 * d)
-                t00, t01 = a00 * sxx + a01 * sxy, a00 * sxy + a01 * syy
-                t10, t11 = a10 * sxx + a11 * sxy, a10 * sxy + a11 * syy
-                n00 = t00 * a00 + t01 * a01 + k00 * (k00 * r00 + k01 * r01) \
-                    + k01 * (k00 * r01 + k01 * r11)
-                n01 = t00 * a10 + t01 * a11 + k00 * (k10 * r00 + k11 * r01) \
-                    + k01 * (k10 * r01 + k11 * r11)
-                n11 = t10 * a10 + t11 * a11 + k10 * (k10 * r00 + k11 * r01) \
-                    + k11 * (k10 * r01 + k11 * r11)
-                covs[i, slot, 0, 0], covs[i, slot, 1, 1] = n00, n11
-                covs[i, slot, 0, 1] = covs[i, slot, 1, 0] = n01
-                quad += i00 * nu_r * nu_r + 2.0 * i01 * nu_r * nu_b + i11 * nu_b * nu_b
-                dets *= det
-                if dets < 1e-200 or dets > 1e200:  # keep the product in range
-                    log_w[i] -= 0.5 * math.log(dets)
-                    dets = 1.0
-                log_w[i] -= 0.5 * log2pi2
-            log_w[i] -= 0.5 * (quad + math.log(dets))
-        top = log_w.max()
-        total = 0.0
-        for i in range(n):
-            total += math.exp(log_w[i] - top)
-        shift = top + math.log(total)
-        sq = 0.0
-        for i in range(n):
-            log_w[i] -= shift
-            w = math.exp(log_w[i])
-            sq += w * w
-        return missing, 1.0 / sq
-
-    @njit(cache=True)
-    def gate_unknown_kernel(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
-                            cols: np.ndarray, valid: np.ndarray, obs: np.ndarray,
-                            r00: float, r01: float, r11: float, gate_known: float,
-                            gate_new: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                      np.ndarray]:
-        """The gating of ``fastslam.associate_unknown`` (FastSLAM 1.0): per particle and
-        observation, the maximum-likelihood candidate below ``gate_known`` and its score
-        (d2 + log|S|), the smallest Mahalanobis distance, and which candidates lie
-        within ``gate_new`` of some observation.
-
-        poses : (N, 3);  means : (N, C, 2);  covs : (N, C, 2, 2);  cols : (W,) slots;
-        valid : (N, W);  obs : (Z, 2)  ->  best slot (N, Z) (-1: none), its score
-        (N, Z), min d2 (N, Z), near (N, W)
-        """
-        n, w_count, z_count = poses.shape[0], cols.shape[0], obs.shape[0]
-        slot = np.full((n, z_count), -1, dtype=np.int64)
-        best = np.full((n, z_count), np.inf)
-        min_d2 = np.full((n, z_count), np.inf)
-        near = np.zeros((n, w_count), dtype=np.bool_)
-        for i in range(n):
-            px, py, pth = poses[i, 0], poses[i, 1], poses[i, 2]
-            for k in range(w_count):
-                if not valid[i, k]:
-                    continue
-                c = cols[k]
-                dx, dy = means[i, c, 0] - px, means[i, c, 1] - py
-                q = max(dx * dx + dy * dy, 1e-9)
-                r = math.sqrt(q)
-                bearing = _wrap_mod(math.atan2(dy, dx) - pth)
-                a, b, c_, d = dx / r, dy / r, -dy / q, dx / q
-                sxx, sxy, syy = covs[i, c, 0, 0], covs[i, c, 0, 1], covs[i, c, 1, 1]
-                u0, u1 = a * sxx + b * sxy, a * sxy + b * syy
-                w0, w1 = c_ * sxx + d * sxy, c_ * sxy + d * syy
-                s00 = u0 * a + u1 * b + r00
-                s01 = u0 * c_ + u1 * d + r01
-                s11 = w0 * c_ + w1 * d + r11
-                det = s00 * s11 - s01 * s01
-                log_det = math.log(det)
-                for j in range(z_count):
-                    nu_r = obs[j, 0] - r
-                    nu_b = _wrap_mod(obs[j, 1] - bearing)
-                    d2 = ((s11 / det) * nu_r * nu_r - (2 * s01 / det) * nu_r * nu_b
-                          + (s00 / det) * nu_b * nu_b)
-                    if d2 < min_d2[i, j]:
-                        min_d2[i, j] = d2
-                    if d2 < gate_new:
-                        near[i, k] = True
-                    if d2 < gate_known and d2 + log_det < best[i, j]:
-                        best[i, j] = d2 + log_det
-                        slot[i, j] = c
-        return slot, best, min_d2, near
-
-    return SimpleNamespace(predict_kernel=predict_kernel,
-                           update_known_kernel=update_known_kernel,
-                           gate_unknown_kernel=gate_unknown_kernel)
+def warm_up() -> None:
+    """Call every kernel once, on a tiny problem, with the argument types a run passes,
+    so that numba loads (or compiles) each now and not inside the first timestep."""
+    f, k = slam(), fusion()
+    n, c = 2, 2
+    poses, log_w = np.zeros((n, 3)), np.zeros(n)
+    means = np.ones((n, c, 2))
+    covs = np.tile(np.eye(2), (n, c, 1, 1))
+    labels = np.zeros((n, c), dtype=np.int64)
+    obs = readonly(np.ones((1, 2)))  # sensor data comes decoded
+    f.predict(poses, readonly(np.full(1, 0.1)), readonly(np.zeros((1, 2))),
+              np.zeros((n, 1, 2), np.float32), 0.1, 0.1, 1.0, True)
+    f.update_known(poses, means, covs, labels, log_w, c, obs, np.zeros(1, np.int64),
+                   1.0, 0.0, 1.0)
+    valid = np.ones((c, n), dtype=bool).T  # fancy-indexed columns come out F-ordered
+    f.gate_unknown(poses, means, covs, np.arange(c, dtype=np.int64), valid, obs,
+                   1.0, 0.0, 1.0, 9.0, 13.0)
+    align = k.align_labels(labels, labels.copy())
+    own = k.information(means, covs, labels, c)
+    k.fuse_add(own.copy(), own, labels, readonly(means), readonly(covs),
+               np.arange(n, dtype=np.int64), align, 0.5)
+    k.fuse_finish(own, means, covs, labels)
+    k.state_change(log_w, poses, labels, means, log_w.copy(), poses.copy(), labels.copy(),
+                   means.copy(), c)

@@ -45,6 +45,7 @@ import time
 
 import zenoh
 
+from agents import kernels
 from agents.agent import CONSENSUS, REPORT, SENSE, Agent, Deadline, Event, PeerLeft, Received, Send
 from agents.gate import SenseGate
 from agents.inbox import Envelope, Inbox
@@ -332,4 +333,7 @@ def serve(robot: int, run: str, config: zenoh.Config, deadline_s: float,
         agent_config = fetch_config(bus, robot, join_timeout_s)
         log.info("robot %d: configured (%s, %d particles)", robot, agent_config.method,
                  agent_config.particles)
-        AgentProcess(bus, agent_config, deadline_s).run()
+        process = AgentProcess(bus, agent_config, deadline_s)
+        if process.agent.params.kernels:  # load them now, not inside the first timestep
+            kernels.warm_up()
+        process.run()

@@ -1,0 +1,135 @@
+"""The consensus kernels (numba): label alignment, the landmark fusion in information
+form and the state change, as loops over particles and slots. At a few dozen landmarks
+per particle numpy spends most of its time between operations; these do the same
+arithmetic in one pass. ``agents.consensus`` keeps the numpy functions as the
+reference that tests compare these with. Import through ``agents.kernels.fusion``:
+this module imports numba.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def information(means: np.ndarray, covs: np.ndarray, labels: np.ndarray,
+                width: int) -> np.ndarray:
+    """Information form (Yxx, Yxy, Yyy, yx, yy) of every used slot (zeros elsewhere).
+
+    means : (N, C, 2);  covs : (N, C, 2, 2);  labels : (N, C)  ->  (N, width, 5)
+    """
+    n = means.shape[0]
+    out = np.zeros((n, width, 5))
+    for i in range(n):
+        for s in range(width):
+            if labels[i, s] < 0:
+                continue
+            a, b, d = covs[i, s, 0, 0], covs[i, s, 0, 1], covs[i, s, 1, 1]
+            det = a * d - b * b
+            yxx, yxy, yyy = d / det, -b / det, a / det
+            mx, my = means[i, s, 0], means[i, s, 1]
+            out[i, s, 0], out[i, s, 1], out[i, s, 2] = yxx, yxy, yyy
+            out[i, s, 3] = yxx * mx + yxy * my
+            out[i, s, 4] = yxy * mx + yyy * my
+    return out
+
+@njit(cache=True)
+def fuse_add(acc: np.ndarray, own: np.ndarray, labels: np.ndarray, means: np.ndarray,
+             covs: np.ndarray, pair: np.ndarray, align: np.ndarray,
+             weight: float) -> None:
+    """In place: acc += weight (Y_theirs - Y_own) over our used slots that the
+    paired neighbour particle holds.
+
+    acc, own : (N, W, 5);  labels : (N, C);  means : (N', C', 2);
+    covs : (N', C', 2, 2);  pair : (N,);  align : (N, C)
+    """
+    n, width = acc.shape[0], acc.shape[1]
+    for i in range(n):
+        j = pair[i]
+        for s in range(width):
+            c = align[i, s]
+            if c < 0 or labels[i, s] < 0:
+                continue
+            a, b, d = covs[j, c, 0, 0], covs[j, c, 0, 1], covs[j, c, 1, 1]
+            det = a * d - b * b
+            yxx, yxy, yyy = d / det, -b / det, a / det
+            mx, my = means[j, c, 0], means[j, c, 1]
+            acc[i, s, 0] += weight * (yxx - own[i, s, 0])
+            acc[i, s, 1] += weight * (yxy - own[i, s, 1])
+            acc[i, s, 2] += weight * (yyy - own[i, s, 2])
+            acc[i, s, 3] += weight * ((yxx * mx + yxy * my) - own[i, s, 3])
+            acc[i, s, 4] += weight * ((yxy * mx + yyy * my) - own[i, s, 4])
+
+@njit(cache=True)
+def fuse_finish(acc: np.ndarray, means: np.ndarray, covs: np.ndarray,
+                labels: np.ndarray) -> None:
+    """In place: each used slot's mean and covariance from its fused information.
+
+    acc : (N, W, 5);  means : (N, C, 2);  covs : (N, C, 2, 2);  labels : (N, C)
+    """
+    n, width = acc.shape[0], acc.shape[1]
+    for i in range(n):
+        for s in range(width):
+            if labels[i, s] < 0:
+                continue
+            yxx, yxy, yyy, yx, yy = (acc[i, s, 0], acc[i, s, 1], acc[i, s, 2],
+                                     acc[i, s, 3], acc[i, s, 4])
+            det = yxx * yyy - yxy * yxy
+            sxx, sxy, syy = yyy / det, -yxy / det, yxx / det
+            means[i, s, 0] = sxx * yx + sxy * yy
+            means[i, s, 1] = sxy * yx + syy * yy
+            covs[i, s, 0, 0], covs[i, s, 1, 1] = sxx, syy
+            covs[i, s, 0, 1] = covs[i, s, 1, 0] = sxy
+
+@njit(cache=True)
+def _weights(log_w: np.ndarray) -> np.ndarray:
+    top = log_w.max()
+    w = np.exp(log_w - top)
+    return w / w.sum()
+
+@njit(cache=True)
+def state_change(log_w_a: np.ndarray, poses_a: np.ndarray, labels_a: np.ndarray,
+                 means_a: np.ndarray, log_w_b: np.ndarray, poses_b: np.ndarray,
+                 labels_b: np.ndarray, means_b: np.ndarray, width: int) -> float:
+    """``agents.consensus.state_change`` from a to b over the first ``width`` slots
+    (both sets hold at least that many).
+
+    log_w_* : (N,);  poses_* : (N, 3);  labels_* : (N, C);  means_* : (N, C, 2)
+    """
+    n = log_w_a.shape[0]
+    wa, wb = _weights(log_w_a), _weights(log_w_b)
+    big = 0.0
+    for i in range(n):
+        big = max(big, abs(wb[i] - wa[i]) * n, abs(poses_b[i, 0] - poses_a[i, 0]),
+                  abs(poses_b[i, 1] - poses_a[i, 1]))
+        dth = (poses_b[i, 2] - poses_a[i, 2] + np.pi) % (2.0 * np.pi) - np.pi
+        big = max(big, abs(dth))
+        for s in range(width):
+            if labels_a[i, s] != labels_b[i, s]:
+                return np.inf
+            if labels_a[i, s] < 0:
+                continue
+            for k in range(2):
+                big = max(big, abs(means_b[i, s, k] - means_a[i, s, k]))
+    return big
+
+@njit(cache=True)
+def align_labels(labels: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """``agents.consensus.align_labels``: per row, a binary search of each label
+    among the other row's sorted labels.  labels : (N, C);  other : (N, C')
+    ->  (N, C)
+    """
+    n, c = labels.shape
+    out = np.full((n, c), -1, dtype=np.intp)
+    for i in range(n):
+        order = np.argsort(other[i])
+        keys = other[i][order]
+        for s in range(c):
+            lab = labels[i, s]
+            if lab < 0:
+                continue
+            k = np.searchsorted(keys, lab)
+            if k < keys.shape[0] and keys[k] == lab:
+                out[i, s] = order[k]
+    return out

@@ -1,0 +1,36 @@
+"""The compiled kernels are cached by numba: a new process loads them, it does not
+compile them again (kernels made inside a function would be)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from agents import kernels
+
+ROOT = Path(__file__).resolve().parents[1]
+COUNT = """
+from agents import filter_kernels, fusion_kernels, kernels
+kernels.warm_up()
+jitted = [d for m in (filter_kernels, fusion_kernels) for d in vars(m).values()
+          if hasattr(d, "stats")]
+print(len(jitted), sum(sum(d.stats.cache_misses.values()) for d in jitted),
+      sum(sum(d.stats.cache_hits.values()) for d in jitted))
+"""
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_a_new_process_loads_every_kernel_from_the_cache() -> None:
+    def counts() -> list[int]:
+        out = subprocess.run([sys.executable, "-c", COUNT], cwd=ROOT, capture_output=True,
+                             text=True, timeout=600, check=True)
+        return [int(x) for x in out.stdout.split()]
+
+    counts()  # compiles whatever this machine has not cached yet
+    jitted, misses, hits = counts()
+    assert jitted >= 8
+    assert misses == 0
+    assert hits >= 8
