@@ -216,8 +216,8 @@ def exchange(robot: int, other: int, port: int, listen: bool, n: int,
              iterations: int) -> list[float]:
     """Take part in ``iterations`` exchanges with ``other``; return the seconds from
     publishing each of this robot's sets to holding the other's of that iteration."""
-    from protocol.bus import AGENT, Bus, Incoming, Presence
-    from protocol.keys import agent_key
+    from protocol.bus import Bus, Incoming, Presence
+    from protocol.keys import AGENT, agent_key
     from protocol.session import build_config
 
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -257,7 +257,11 @@ def zenoh_iteration_ms(n: int, iterations: int) -> dict[str, float]:
     try:
         times = exchange(1, 2, port, True, n, iterations)
     finally:
-        peer.wait(timeout=60)
+        try:
+            peer.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            peer.kill()
+            peer.wait()
     ms = np.array(times[10:]) * 1e3  # without the warm-up
     return {"median": float(np.median(ms)), "min": float(ms.min()), "max": float(ms.max()),
             "p90": float(np.percentile(ms, 90))}

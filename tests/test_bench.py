@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from cslam.bench import scaling_figure
-from cslam.measure import bytes_per_iteration
+from cslam.measure import bytes_per_iteration, zenoh_iteration_ms
 
 
 def test_compact_particle_sets_are_smaller_and_deltas_smaller_still() -> None:
@@ -20,3 +20,8 @@ def test_scaling_figure_is_a_png(tmp_path: Path) -> None:
                                           "realtime_factor": spread} for k in (4, 8)}}
     path = scaling_figure(result, tmp_path / "s.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_zenoh_iteration_runs_between_two_processes() -> None:
+    ms = zenoh_iteration_ms(25, 20)
+    assert 0.0 < ms["min"] <= ms["median"] <= ms["max"] < 1000.0
