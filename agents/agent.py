@@ -59,6 +59,7 @@ from protocol import (
     decode,
     encode,
 )
+from protocol.messages import frame_id
 
 # Unknown association: a landmark is handed to neighbours once seen this often, so that
 # tentative (possibly spurious) landmarks stay local until confirmed.
@@ -94,7 +95,15 @@ class PeerLeft:
     robot: int
 
 
-Event = Received | Deadline | PeerLeft
+@dataclass(frozen=True, slots=True)
+class PeerJoined:
+    """Robot ``robot`` is there (its liveliness token appeared): after a ``PeerLeft`` it
+    is a fresh start of that robot, to be waited for again."""
+
+    robot: int
+
+
+Event = Received | Deadline | PeerLeft | PeerJoined
 
 
 @dataclass(frozen=True, slots=True)
@@ -236,6 +245,10 @@ class Agent:
         elif isinstance(event, PeerLeft):
             self.left.add(event.robot)
             self._advance(now, out)
+        elif isinstance(event, PeerJoined):
+            if event.robot in self.left:
+                self.left.discard(event.robot)
+                self._codec.forget(event.robot)  # what it held of ours died with it
         else:
             self._advance(now, out, force=True)
         self._compute_s += self._clock() - self._mark
@@ -256,6 +269,8 @@ class Agent:
         if msg.t <= self._last_t:
             self._reject("world", f"timestep {msg.t} is not after {self._last_t}")
             return
+        if self._last_t < 0:  # the first data: our frame starts here
+            self.frame = frame_id(self.robot, msg.t)
         self._last_t = msg.t
         self._queue.append(msg)
         if self.phase is Phase.IDLE:

@@ -207,6 +207,11 @@ class CompactCodec:
         ps.mark()
         return msg
 
+    def forget(self, peer: int) -> None:
+        """Drop what is known of ``peer``'s states and of what it holds (it restarted)."""
+        self._held.pop(peer, None)
+        self._acked.pop(peer, None)
+
     def incoming(self, msg: ConsensusCompact) -> ConsensusMsg:
         """The full state a compact message describes. Raises ProtocolError when its
         base is not held."""

@@ -123,8 +123,8 @@ class FrameTable:
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The table as (from (F,), to (F,), T (F, 3)) arrays, in a fixed order."""
         keys = sorted(self._table)
-        frm = np.array([k[0] for k in keys], dtype=np.int32)
-        to = np.array([k[1] for k in keys], dtype=np.int32)
+        frm = np.array([k[0] for k in keys], dtype=np.int64)
+        to = np.array([k[1] for k in keys], dtype=np.int64)
         Ts = np.array([self._table[k] for k in keys], dtype=float).reshape(-1, 3)
         return frm, to, Ts
 

@@ -33,8 +33,9 @@ run in that order).
 End: when the world's token vanishes (after the final timestep's reports, or because
 it died), the agent waits for the reports of its last neighbours (at most the
 deadline: their last messages may still be on the way), publishes its traffic and
-leaves. A neighbour whose token vanishes
-is not waited for (``PeerLeft``).
+leaves. A neighbour whose token vanishes is not waited for (``PeerLeft``); when it
+comes back (the robot's agent was started again), it is a fresh robot in a frame of
+its own (``PeerJoined``), waited for again, that merges back by the frame agreement.
 """
 
 from __future__ import annotations
@@ -46,7 +47,18 @@ import time
 import zenoh
 
 from agents import kernels
-from agents.agent import CONSENSUS, REPORT, SENSE, Agent, Deadline, Event, PeerLeft, Received, Send
+from agents.agent import (
+    CONSENSUS,
+    REPORT,
+    SENSE,
+    Agent,
+    Deadline,
+    Event,
+    PeerJoined,
+    PeerLeft,
+    Received,
+    Send,
+)
 from agents.gate import SenseGate
 from agents.inbox import Envelope, Inbox
 from protocol import (
@@ -227,6 +239,7 @@ class AgentProcess:
             return
         if ev.alive:
             self._visible.add(ev.ident)
+            self._handle(PeerJoined(ev.ident))
             if ev.ident in self._unqueried:
                 self._query(ev.ident, self._unqueried.pop(ev.ident))
         else:

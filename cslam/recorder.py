@@ -16,7 +16,8 @@ every agent's ``Report``) and writes::
 Reports and ground truth may arrive in any order: a metrics row (and its two TUM lines)
 is written, and flushed, as soon as the world info, the truth of timestep t and the
 report of robot k at t are all in. Estimates are mapped to the world frame with the true
-start pose of the robot whose frame the report names.
+pose of the origin of the frame the report names: the start pose of that robot, or,
+for a robot restarted mid-run, its true pose just before its first timestep.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from cslam.metrics import (
     se2_to_world,
 )
 from protocol.accounting import traffic_table
-from protocol.messages import GroundTruth, ProcessStats, Report, WorldInfo
+from protocol.messages import GroundTruth, ProcessStats, Report, WorldInfo, frame_origin
 
 
 class Row(NamedTuple):
@@ -150,6 +151,7 @@ class Recorder:
         self._truth: dict[int, GroundTruth] = {}  # timesteps still missing reports
         self._truth_seen: set[int] = set()
         self._pending: dict[int, dict[int, Report]] = {}  # t -> sender -> report
+        self._origins: dict[tuple[int, int], np.ndarray] = {}  # (robot, t) -> true pose
         self._written: set[tuple[int, int]] = set()  # (robot, t) with a row
         self._rows_at: Counter[int] = Counter()  # rows written per timestep
         self._rows: dict[int, list[Row]] = {}  # per robot, in writing order
@@ -197,11 +199,17 @@ class Recorder:
             return
         self._truth_seen.add(gt.t)
         self._truth[gt.t] = gt
+        for k, pose in zip(gt.robot_ids.tolist(), gt.poses, strict=True):
+            self._origins[(k, gt.t)] = pose  # the origin of frames started at t + 1
         if self._clock is None or gt.t > self._clock[0]:
             self._clock = (gt.t, gt.time)
             self._link_events(gt)
         for rep in self._pending.pop(gt.t, {}).values():
             self._accept(rep)
+        for t in [t for t, reps in self._pending.items()
+                  if any(frame_origin(r.frame)[1] == gt.t + 1 for r in reps.values())]:
+            for rep in self._pending.pop(t).values():  # they waited for this origin
+                self._accept(rep)
 
     def on_report(self, rep: Report) -> None:
         """Take one robot's report; logs the messages it says it rejected."""
@@ -294,11 +302,12 @@ class Recorder:
             if rep.sender not in self._index:
                 self._unknown(rep, f"robot {rep.sender} is not in the world")
                 return
-            if rep.frame not in self._index:
+            robot, _ = frame_origin(rep.frame)
+            if robot not in self._index:
                 self._unknown(rep, f"frame {rep.frame} is not a robot of the world")
                 return
         gt = self._truth.get(rep.t)
-        if self._info is None or gt is None:
+        if self._info is None or gt is None or self._origin(rep.frame) is None:
             self._pending.setdefault(rep.t, {})[rep.sender] = rep
             return
         where = np.flatnonzero(gt.robot_ids == rep.sender)
@@ -312,7 +321,8 @@ class Recorder:
         """One metrics row and its TUM lines; where the true pose is unknown (``valid``
         false) the pose error is left empty and no ground-truth line is written."""
         k, t = rep.sender, rep.t
-        start = info.starts[self._index[rep.frame]]
+        start = self._origin(rep.frame)
+        assert start is not None
         pose = se2_to_world(start, rep.pose)
         mm = map_metrics(points_to_world(start, rep.map_means), info.landmarks,
                          info.match_gate)
@@ -347,6 +357,16 @@ class Recorder:
         self._rows_at[t] += 1
         if self._rows_at[t] >= len(self._index):
             del self._truth[t]  # every robot has its row: the truth is no longer needed
+
+    def _origin(self, frame: int) -> np.ndarray | None:
+        """The true pose, in the world, of the origin of a frame (see
+        ``protocol.messages.frame_id``): a robot's start pose, or for a robot restarted
+        at timestep t0, its true pose at t0 - 1 (None while that truth is not in)."""
+        assert self._info is not None
+        robot, first_t = frame_origin(frame)
+        if first_t == 0:
+            return self._info.starts[self._index[robot]]
+        return self._origins.get((robot, first_t - 1))
 
     def _tum_files(self, k: int) -> tuple[TextIO, TextIO]:
         if k not in self._tum:

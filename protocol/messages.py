@@ -32,6 +32,25 @@ F64 = ("<f8",)
 FLOAT = ("<f8", "<f4")
 I32 = ("<i4",)
 I64 = ("<i8",)
+FRAME_IDS = ("<i8", "<i4")
+
+# A frame id names the local frame of one start of one robot: robot + FRAME_STRIDE * t0,
+# where t0 is the first timestep the robot processed in it (0 for a robot that was
+# there from the start, whose frame id is then its robot id). A robot restarted
+# mid-run thus starts in a fresh frame that no other robot's old tables know.
+FRAME_STRIDE = 1 << 20
+MAX_FRAME = (1 << 62) - 1
+
+
+def frame_id(robot: int, first_t: int) -> int:
+    """The id of robot ``robot``'s local frame when it started at timestep ``first_t``."""
+    return robot + FRAME_STRIDE * first_t
+
+
+def frame_origin(frame: int) -> tuple[int, int]:
+    """(robot, first timestep) of a frame id: its origin is that robot's true pose at
+    its start (first timestep 0) or at the timestep before the first."""
+    return frame % FRAME_STRIDE, frame // FRAME_STRIDE
 
 
 def _sym_pd(name: str, sxx: np.ndarray, sxy: np.ndarray, syy: np.ndarray) -> None:
@@ -124,8 +143,8 @@ class SensorData:
 class ConsensusMsg:
     """A robot's state for iteration ``iteration`` of the consensus at timestep ``t``.
 
-    The particle set is in the sender's current frame (``frame``: the robot id whose
-    local frame it is). ``change`` is the sender's largest state change at its previous
+    The particle set is in the sender's current frame (``frame``: a frame id, see
+    ``frame_id``). ``change`` is the sender's largest state change at its previous
     iteration (-1 before the first). The detections are the sender's of this timestep;
     the frame table lists transforms the sender knows: frame ``frame_from[i]``
     expressed in frame ``frame_to[i]`` is ``frame_T[i]``.
@@ -136,7 +155,7 @@ class ConsensusMsg:
     sender: int = scalar(int, low=1, high=1 << 20)
     t: int = scalar(int, low=0)
     iteration: int = scalar(int, low=1, high=1000)
-    frame: int = scalar(int, low=1, high=1 << 20)
+    frame: int = scalar(int, low=1, high=MAX_FRAME)
     degree: int = scalar(int, low=0, high=1 << 20)  # sender's radio neighbour count
     change: float = scalar(float, low=-1.0)
     log_w: np.ndarray = array(*F64, shape=("N",))
@@ -148,8 +167,8 @@ class ConsensusMsg:
     det_ids: np.ndarray = array(*I32, shape=("D",))
     det: np.ndarray = array(*F64, shape=("D", 3))
     det_has_heading: np.ndarray = array("|b1", shape=("D",))
-    frame_from: np.ndarray = array(*I32, shape=("F",))
-    frame_to: np.ndarray = array(*I32, shape=("F",))
+    frame_from: np.ndarray = array(*FRAME_IDS, shape=("F",))
+    frame_to: np.ndarray = array(*FRAME_IDS, shape=("F",))
     frame_T: np.ndarray = array(*F64, shape=("F", 3))
 
     def __post_init__(self) -> None:
@@ -191,7 +210,7 @@ class ConsensusCompact:
     sender: int = scalar(int, low=1, high=1 << 20)
     t: int = scalar(int, low=0)
     iteration: int = scalar(int, low=1, high=1000)
-    frame: int = scalar(int, low=1, high=1 << 20)
+    frame: int = scalar(int, low=1, high=MAX_FRAME)
     degree: int = scalar(int, low=0, high=1 << 20)
     change: float = scalar(float, low=-1.0)
     base_t: int = scalar(int, low=-1)
@@ -210,8 +229,8 @@ class ConsensusCompact:
     det_ids: np.ndarray = array(*I32, shape=("D",))
     det: np.ndarray = array(*F64, shape=("D", 3))
     det_has_heading: np.ndarray = array("|b1", shape=("D",))
-    frame_from: np.ndarray = array(*I32, shape=("F",))
-    frame_to: np.ndarray = array(*I32, shape=("F",))
+    frame_from: np.ndarray = array(*FRAME_IDS, shape=("F",))
+    frame_to: np.ndarray = array(*FRAME_IDS, shape=("F",))
     frame_T: np.ndarray = array(*F64, shape=("F", 3))
     acks_from: np.ndarray = array(*I32, shape=("A",))
     acks_t: np.ndarray = array(*I32, shape=("A",))
@@ -269,7 +288,7 @@ class Report:
     t: int = scalar(int, low=0)
     time: float = scalar(float, low=0.0)
     mode: str = scalar(str, choices=MODES)
-    frame: int = scalar(int, low=1, high=1 << 20)
+    frame: int = scalar(int, low=1, high=MAX_FRAME)
     transform: np.ndarray = array(*F64, shape=(3,))
     pose: np.ndarray = array(*F64, shape=(3,))
     map_means: np.ndarray = array(*F64, shape=("M", 2))

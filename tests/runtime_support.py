@@ -127,3 +127,21 @@ class Processes:
         """Wait for ``proc``; return its exit code and its stderr."""
         _, err = proc.communicate(timeout=timeout_s)
         return proc.returncode, err
+
+
+def pid_of(run: str, marker: str) -> int:
+    """The one process of run ``run`` whose command line has an argument ``marker``
+    (e.g. ``--id=2``, ``world``)."""
+    found = [pid for pid in processes_of(run)
+             if marker.encode() in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")]
+    assert len(found) == 1, f"{len(found)} processes with {marker} in run {run}"
+    return found[0]
+
+
+def option_of(pid: int, name: str) -> str:
+    """The value of option ``--name=VALUE`` on process ``pid``'s command line."""
+    prefix = f"--{name}=".encode()
+    for arg in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0"):
+        if arg.startswith(prefix):
+            return arg[len(prefix):].decode()
+    raise AssertionError(f"process {pid} has no --{name}=")

@@ -1,5 +1,5 @@
-"""What a user can break: an endpoint nobody listens on, a process killed mid-run,
-Ctrl-C to `cslam run`, agents that never come."""
+"""What a user can break: an endpoint nobody listens on, a process killed mid-run (and
+started again), Ctrl-C to `cslam run`, agents that never come."""
 
 from __future__ import annotations
 
@@ -13,11 +13,15 @@ from pathlib import Path
 import pytest
 
 from cslam.launcher import free_port
+from protocol.messages import frame_id
+from tests.live_support import write_pair
 from tests.runtime_support import (
     THREE,
     TWO,
     Processes,
     new_run_id,
+    option_of,
+    pid_of,
     processes_of,
     rows,
     wait_until,
@@ -97,3 +101,43 @@ def test_ctrl_c_to_run_stops_every_child_and_writes_the_summary(
     summary = json.loads((out / "summary.json").read_text())
     assert summary["totals"]["rows"] >= 20
     assert summary["totals"]["rows"] == len(rows(out))
+
+
+def test_an_agent_killed_and_started_again_rejoins_in_a_fresh_frame_and_merges_back(
+        procs: Processes, tmp_path: Path) -> None:
+    """SIGKILL robot 2 (most likely inside a consensus iteration: they run all the
+    time), start `cslam agent --id 2` again: robot 1 does not wait for the dead one,
+    and the new robot 2 starts in a frame of its own, then merges into robot 1's."""
+    run, out = new_run_id(), tmp_path / "out"
+    scenario = write_pair(tmp_path / "pair.toml", steps=300)
+    deadline_s = 0.5
+    proc = procs.start("run", f"--scenario={scenario}", f"--out={out}", f"--run={run}",
+                       "--realtime", "--rate=4", f"--deadline={deadline_s:g}", "--quiet",
+                       run=run)  # 20 timesteps a second: 15 s
+    merged = lambda: [r for r in rows(out) if r["robot"] == "2" and r["frame"] == "1"]  # noqa: E731
+    wait_until(lambda: len(merged()) >= 10, 60, "robot 2 in robot 1's frame")
+    world = pid_of(run, "world")
+    endpoint = option_of(world, "listen")
+    os.kill(pid_of(run, "--id=2"), signal.SIGKILL)
+    killed_at = max(int(r["timestep"]) for r in rows(out))
+    again = procs.start("agent", "--id=2", f"--run={run}", f"--connect={endpoint}",
+                        "--listen=tcp/127.0.0.1:0", f"--deadline={deadline_s:g}",
+                        "--log-level=warning", run=run)
+    code, err = procs.finish(proc, timeout_s=120)
+    assert code == 0, err
+    assert "agent 2 exited with signal 9" in err
+    assert procs.finish(again, timeout_s=30)[0] == 0
+    table = rows(out)
+    one = [r for r in table if r["robot"] == "1"]
+    assert [int(r["timestep"]) for r in one] == list(range(len(one)))  # nothing lost
+    assert len(one) > killed_at + 100
+    # robot 1 never waited more than a deadline for the dead robot
+    assert max(float(r["wait_ms"]) for r in one if int(r["timestep"]) >= killed_at) \
+        < 1000 * deadline_s
+    back = [r for r in table if r["robot"] == "2" and int(r["timestep"]) > killed_at + 1]
+    first = int(back[0]["timestep"])
+    assert int(back[0]["frame"]) == frame_id(2, first)  # a fresh frame of its own
+    later = [r for r in back if r["frame"] == "1" and r["mode"] == "multi"]
+    assert later, "the restarted robot 2 never merged back into robot 1's frame"
+    assert float(later[-1]["pose_error"]) < 5.0  # and the merge is right
+    assert processes_of(run) == []
