@@ -25,10 +25,11 @@ appears. As a safety net, when the consensus has not moved for ``retry_s`` (a qu
 of the deadline, at most 1 s), the agent asks its neighbours of the timestep again.
 Lock-step runs lose nothing.
 
-The agent also subscribes to its current neighbours' reports: sensor data of t + 1
-waits in a ``SenseGate`` until each neighbour of t has reported t, so that all their
-messages of t are in first (Zenoh keeps one peer's messages in order, and the callbacks
-run in that order).
+It keeps its reports and answers queries for them (``History``), for a recorder started
+again mid-run. The agent also subscribes to its current neighbours' reports: sensor data
+of t + 1 waits in a ``SenseGate`` until each neighbour of t has reported t, so that all
+their messages of t are in first (Zenoh keeps one peer's messages in order, and the
+callbacks run in that order).
 
 End: when the world's token vanishes (after the final timestep's reports, or because
 it died), the agent waits for the reports of its last neighbours (at most the
@@ -72,7 +73,7 @@ from protocol import (
     peek,
 )
 from protocol.accounting import ANY, Ledger
-from protocol.bus import Bus, Incoming, Presence, decode_incoming
+from protocol.bus import Bus, History, Incoming, Presence, decode_incoming
 from protocol.keys import AGENT, CONFIG, STATS, WORLD, agent_key, robot_world_key
 from protocol.session import SessionError
 
@@ -132,12 +133,14 @@ class AgentProcess:
         self.ledger = Ledger()
         self.inbox = Inbox(on_drop=self._on_drop)
         self.recent = Recent()
+        self.reports = History()  # for a recorder that missed them
         self.gate = SenseGate(deadline_s)
         self._subs: dict[int, tuple[zenoh.Subscriber, zenoh.Subscriber]] = {}
         self._unqueried: dict[int, int] = {}  # subscribed, not yet visible: robot -> from t
         self._visible: set[int] = set()  # agents whose token this process sees
         self.rejections: list[str] = []  # neighbours' reports this shell refused
         self._last_sense = -1
+        self._final = False  # the world's data of the final timestep came
         self._world_gone_at: float | None = None
         # A safety net: when the consensus makes no progress for a while, ask the
         # neighbours again for their messages of this timestep (copies are dropped).
@@ -149,6 +152,7 @@ class AgentProcess:
         run = self.run_id
         self.bus.subscribe(robot_world_key(run, self.robot, SENSE), SENSE)
         self.bus.answer(agent_key(run, self.robot, CONSENSUS), self._answer)
+        self.bus.answer(agent_key(run, self.robot, REPORT), self._answer_reports)
         self.bus.watch(AGENT)
         self.bus.announce(AGENT, self.robot)
         while not self._done():
@@ -219,6 +223,7 @@ class AgentProcess:
         if (msg is not None and msg.run == self.run_id and msg.robot == self.robot
                 and msg.t > self._last_sense):
             t = self._last_sense = msg.t
+            self._final = msg.final
             self.inbox.on_sense(msg.t, msg.nbr_ids.tolist())
             self._sync_subscriptions()
         self.gate.add(t, payload, time.monotonic())
@@ -232,7 +237,12 @@ class AgentProcess:
     def _on_presence(self, ev: Presence) -> None:
         if ev.role == WORLD:
             if not ev.alive and self._world_gone_at is None:
-                log.info("robot %d: the world has left", self.robot)
+                if self._final:
+                    log.info("robot %d: the world has left", self.robot)
+                else:
+                    log.warning("robot %d: the world of run %s is gone before the end "
+                                "(last timestep %d); stopping", self.robot, self.run_id,
+                                self._last_sense)
                 self._world_gone_at = time.monotonic()
             return
         if ev.ident == self.robot:
@@ -276,6 +286,11 @@ class AgentProcess:
             elif send.channel == REPORT:
                 self.bus.put(agent_key(self.run_id, self.robot, REPORT), send.payload)
                 self.ledger.sent([ANY], REPORT, size)
+                self.reports.add(peek(send.payload).t, send.payload)
+
+    def _answer_reports(self, query: zenoh.Query) -> None:
+        for payload in self.reports.answer(query, agent_key(self.run_id, self.robot, REPORT)):
+            self.ledger.replayed(ANY, REPORT, len(payload))
 
     def _answer(self, query: zenoh.Query) -> None:
         """Reply to a neighbour's query with this agent's recent messages for it."""

@@ -368,7 +368,10 @@ def cmd_agent(args: argparse.Namespace) -> int:
 def cmd_record(args: argparse.Namespace) -> int:
     from cslam.record import record
 
-    out = None if args.out is None else results_dir(args.out, "", "", 0)
+    if args.resume and args.out is None:
+        raise UserError("--resume needs the --out folder to go on with")
+    out = args.out if args.resume else None if args.out is None else results_dir(
+        args.out, "", "", 0)
     with _progress_bar(quiet=not args.progress) as progress:
         task = progress.add_task(f"run {args.run}", total=None)
         out, summary = record(
@@ -376,7 +379,8 @@ def cmd_record(args: argparse.Namespace) -> int:
             lambda info: results_dir(None, info.scenario, info.method, info.seed),
             args.join_timeout,
             on_progress=lambda done, total: progress.update(task, completed=done,
-                                                             total=total))
+                                                             total=total),
+            resume=args.resume)
     if summary is None or out is None:
         raise UserError(f"run {args.run}: the world never said what to record")
     if not args.quiet:
@@ -454,6 +458,9 @@ def add_runtime_commands(sub: argparse._SubParsersAction) -> None:
     record.add_argument("--out", type=Path, help="results folder (default: "
                         "results/<scenario>-<method>-<seed>-<time>)")
     record.add_argument("--quiet", action="store_true", help="no summary table")
+    record.add_argument("--resume", action="store_true",
+                        help="go on with the --out folder of a recorder of this run that "
+                             "was stopped or died: append, fill in the rows it missed")
     record.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
                         help="show a progress bar (default: on)")
     _add_process_options(record)

@@ -8,6 +8,9 @@ For live views (`cslam dashboard`) it publishes what it writes: every line of
 events.jsonl on ``recorder/events`` as it is written, and the evaluated errors and
 coverage of the metrics rows on ``recorder/metrics``, every ``METRICS_EVERY_S``.
 Ctrl-C and SIGTERM stop it between two messages, never in the middle of a row.
+When the world appears it asks the world and the agents for the ground truth and the
+reports they published before (``History``): a recorder started again with
+``--resume`` on the same folder fills in the rows it missed, and writes none twice.
 It stops when the world's token vanishes (the world leaves after the final
 timestep's reports, or died), once the world and every agent that was still there
 have sent their traffic (at most ``STATS_GRACE_S`` later: a token may vanish before
@@ -28,7 +31,7 @@ import zenoh
 from cslam.recorder import Recorder, Row
 from protocol import GroundTruth, ProcessStats, ProtocolError, Report, WorldInfo, decode, encode
 from protocol.accounting import ANY, Ledger
-from protocol.bus import Bus, Incoming, Presence, decode_incoming, signals_as_flag
+from protocol.bus import FROM, Bus, Incoming, Presence, decode_incoming, signals_as_flag
 from protocol.keys import (
     AGENT,
     EVENTS,
@@ -48,6 +51,8 @@ from protocol.session import SessionError
 
 log = logging.getLogger("cslam.record")
 
+_REPLAY = {TRUTH: f"{TRUTH}-replay", REPORT: f"{REPORT}-replay"}  # query reply channels
+_LIVE = {replay: live for live, replay in _REPLAY.items()}
 STATS_GRACE_S = 3.0
 METRICS_EVERY_S = 0.25  # how often the rows written are published, at most
 
@@ -58,9 +63,11 @@ class RecordProcess:
 
     def __init__(self, bus: Bus, out: Path | None, name_out: Callable[[WorldInfo], Path],
                  join_timeout_s: float = 60.0,
-                 on_progress: Callable[[int, int], None] | None = None) -> None:
+                 on_progress: Callable[[int, int], None] | None = None,
+                 resume: bool = False) -> None:
         self.bus, self.run_id = bus, bus.run
         self._out, self._name_out = out, name_out
+        self._resume = resume
         self._join_timeout_s = join_timeout_s
         self._on_progress = on_progress
         self.ledger = Ledger()
@@ -161,19 +168,25 @@ class RecordProcess:
         except (SessionError, ProtocolError) as err:
             raise SessionError(f"no world info for run {self.run_id!r}: {err}") from None
         self._steps = info.steps
-        self._make_recorder(self._out or self._name_out(info)).on_world(info)
+        recorder = self._make_recorder(self._out or self._name_out(info))
+        recorder.on_world(info)
+        # What was published before this recorder was there (it was started again):
+        since = {FROM: str(recorder.resume_from())}
+        self.bus.query(world_key(self.run_id, TRUTH), _REPLAY[TRUTH], since)
+        self.bus.query(agent_key(self.run_id, "*", REPORT), _REPLAY[REPORT], since)
 
     def _make_recorder(self, out: Path) -> Recorder:
         self.out_dir = out
         self.recorder = recorder = Recorder(out, on_event=self._publish_event,
-                                            on_row=self._rows.append)
+                                            on_row=self._rows.append, resume=self._resume)
         for call in self._early:
             call(recorder)
         self._early.clear()
         return recorder
 
     def _on_incoming(self, ev: Incoming) -> None:
-        sender, channel = ev.key.robot, ev.channel
+        sender, replay = ev.key.robot, ev.channel in _LIVE
+        channel = _LIVE.get(ev.channel, ev.channel)
         expect = {TRUTH: GroundTruth, REPORT: Report, STATS: ProcessStats,
                   EVENTS: RunEvent}[channel]
         self.ledger.received(ANY if channel == TRUTH else sender, channel, len(ev.payload))
@@ -198,7 +211,8 @@ class RecordProcess:
             self._later(lambda r: r.on_stats(msg))
         elif isinstance(msg, GroundTruth):
             self._later(lambda r: r.on_truth(msg))
-        else:
+        elif not (replay and self.recorder is not None
+                  and self.recorder.has_row(msg.sender, msg.t)):  # a replayed repeat
             self._later(lambda r: r.on_report(msg))
             self._progress(msg.t)
 
@@ -245,11 +259,11 @@ class RecordProcess:
 
 def record(run: str, config: zenoh.Config, out: Path | None,
            name_out: Callable[[WorldInfo], Path], join_timeout_s: float,
-           on_progress: Callable[[int, int], None] | None = None
+           on_progress: Callable[[int, int], None] | None = None, resume: bool = False
            ) -> tuple[Path | None, dict[str, Any] | None]:
     """Record run ``run``; return the results folder and the summary (None, None if
     the world never told what to record and no ``out`` was given)."""
     with Bus.open(config, run) as bus:
-        process = RecordProcess(bus, out, name_out, join_timeout_s, on_progress)
+        process = RecordProcess(bus, out, name_out, join_timeout_s, on_progress, resume)
         summary = process.run()
     return process.out_dir, summary

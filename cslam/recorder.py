@@ -30,7 +30,7 @@ from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
-from typing import Any, NamedTuple, Self, TextIO
+from typing import Any, NamedTuple, Self, TextIO, get_type_hints
 
 import numpy as np
 
@@ -98,6 +98,21 @@ def _sort_tum(path: Path) -> None:
     path.write_text("".join(lines))
 
 
+def _read_rows(path: Path) -> list[Row]:
+    """The rows of a metrics.csv written before; a last line cut short (the writer was
+    killed in the middle of it) is removed from the file."""
+    text = path.read_text()
+    if not text.endswith("\n"):
+        text = text[:text.rfind("\n") + 1]
+        path.write_text(text)
+    lines = csv.reader(text.splitlines()[1:])
+    hints = get_type_hints(Row)
+    kinds: dict[Any, Callable[[str], Any]] = {
+        int: int, str: str, float: lambda v: float(v) if v else math.nan}
+    parse = [kinds[hints[name]] for name in METRICS_COLUMNS]
+    return [Row(*(f(v) for f, v in zip(parse, line, strict=True))) for line in lines if line]
+
+
 def _plain(o: object) -> object:
     """JSON fallback for numpy values (anything else is written as its str)."""
     if isinstance(o, np.generic):
@@ -121,6 +136,10 @@ def _mean_finite(values: list[float | None]) -> float | None:
 class Recorder:
     """Writes one run's results folder from its WorldInfo, GroundTruth and Reports.
 
+    With ``resume``, it goes on with the results folder a recorder before it was
+    writing (killed or stopped mid-run): metrics.csv, events.jsonl and the TUM files are
+    appended to, and a report whose row is already there counts as a repeat.
+
     Feed it with ``on_world``, ``on_truth`` and ``on_report`` in any order, add events
     with ``event``, finish with ``close`` (also on leaving a ``with`` block).
     ``on_event`` hears of every line written to events.jsonl (its JSON text) and
@@ -132,16 +151,20 @@ class Recorder:
     """
 
     def __init__(self, out_dir: Path, on_event: Callable[[str], None] | None = None,
-                 on_row: Callable[[Row], None] | None = None) -> None:
+                 on_row: Callable[[Row], None] | None = None, resume: bool = False) -> None:
         self.out_dir = Path(out_dir)
         self._on_event, self._on_row = on_event, on_row
         (self.out_dir / "trajectories").mkdir(parents=True, exist_ok=True)
         (self.out_dir / "maps").mkdir(exist_ok=True)
-        self._metrics = (self.out_dir / "metrics.csv").open("w", newline="")
+        metrics = self.out_dir / "metrics.csv"
+        kept = _read_rows(metrics) if resume and metrics.exists() else None
+        self._mode = "w" if kept is None else "a"
+        self._metrics = metrics.open(self._mode, newline="")
         self._csv = csv.writer(self._metrics, lineterminator="\n")
-        self._csv.writerow(METRICS_COLUMNS)
+        if kept is None:
+            self._csv.writerow(METRICS_COLUMNS)
         self._metrics.flush()
-        self._events = (self.out_dir / "events.jsonl").open("w")
+        self._events = (self.out_dir / "events.jsonl").open(self._mode)
         self._tum: dict[int, tuple[TextIO, TextIO]] = {}
         self._tum_last: dict[int, float] = {}  # latest TUM time written per robot
         self._tum_unsorted: set[int] = set()
@@ -162,6 +185,9 @@ class Recorder:
         self._traffic: dict[str, dict[str, dict[str, dict[str, int]]]] = {}
         self.unknown_reports = 0
         self.duplicates = 0
+        for row in kept or []:
+            self._keep_row(row)
+            self._tum_unsorted.add(row.robot)  # replayed reports may come in any order
 
     @property
     def rows_written(self) -> int:
@@ -350,13 +376,26 @@ class Recorder:
         est_f.flush()
         gt_f.flush()
 
-        self._written.add((k, t))
-        self._rows.setdefault(k, []).append(row)
+        self._keep_row(row)
         if k not in self._final or t > self._final[k][0]:
             self._final[k] = (t, start, rep)
-        self._rows_at[t] += 1
         if self._rows_at[t] >= len(self._index):
             del self._truth[t]  # every robot has its row: the truth is no longer needed
+
+    def _keep_row(self, row: Row) -> None:
+        """Count a row written (now, or by the recorder this one resumes)."""
+        self._written.add((row.robot, row.timestep))
+        self._rows.setdefault(row.robot, []).append(row)
+        self._rows_at[row.timestep] += 1
+
+    def resume_from(self) -> int:
+        """The first timestep whose rows may be missing: the lowest of the robots'
+        newest rows (0 with none)."""
+        return min((max(r.timestep for r in rows) for rows in self._rows.values()), default=0)
+
+    def has_row(self, robot: int, t: int) -> bool:
+        """Whether robot ``robot``'s row of timestep ``t`` is written."""
+        return (robot, t) in self._written
 
     def _origin(self, frame: int) -> np.ndarray | None:
         """The true pose, in the world, of the origin of a frame (see
@@ -371,8 +410,8 @@ class Recorder:
     def _tum_files(self, k: int) -> tuple[TextIO, TextIO]:
         if k not in self._tum:
             d = self.out_dir / "trajectories"
-            self._tum[k] = ((d / f"robot{k}.est.tum").open("w"),
-                            (d / f"robot{k}.gt.tum").open("w"))
+            self._tum[k] = ((d / f"robot{k}.est.tum").open(self._mode),
+                            (d / f"robot{k}.gt.tum").open(self._mode))
         return self._tum[k]
 
     def _link_events(self, gt: GroundTruth) -> None:

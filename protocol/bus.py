@@ -12,10 +12,12 @@ drop (lock-step runs must lose nothing).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import queue
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -72,6 +74,39 @@ class Request:
 
 
 BusEvent = Incoming | Presence | Request
+
+FROM = "from"  # the query parameter of ``History``: the first timestep wanted
+
+
+class History:
+    """The payloads a process published per timestep on one key, kept (the newest
+    ``keep``) to answer queries ``key?from=<t>`` of a process that missed them (a
+    recorder started again); shared with the Zenoh thread that answers."""
+
+    def __init__(self, keep: int = 100_000) -> None:
+        self._items: collections.deque[tuple[int, bytes]] = collections.deque(maxlen=keep)
+        self._lock = threading.Lock()
+
+    def add(self, t: int, payload: bytes) -> None:
+        with self._lock:
+            self._items.append((t, payload))
+
+    def since(self, t: int) -> list[bytes]:
+        """The payloads of timestep ``t`` on, in the order published."""
+        with self._lock:
+            return [payload for s, payload in self._items if s >= t]
+
+    def answer(self, query: zenoh.Query, key: str) -> list[bytes]:
+        """Reply to ``query`` with the payloads it asks for, on ``key``; return them."""
+        try:
+            since = int(query.parameters.get(FROM) or "0")
+        except ValueError:
+            query.reply_err(f"expected the parameter {FROM}=<timestep>")
+            return []
+        found = self.since(since)
+        for payload in found:
+            query.reply(key, payload)
+        return found
 
 
 def interrupt_on_signals() -> None:

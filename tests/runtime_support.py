@@ -145,3 +145,26 @@ def option_of(pid: int, name: str) -> str:
         if arg.startswith(prefix):
             return arg[len(prefix):].decode()
     raise AssertionError(f"process {pid} has no --{name}=")
+
+
+def start_by_hand(procs: Processes, run: str, scenario: Path, out: Path, robots: list[int],
+                  *world_options: str, deadline_s: float = 2.0
+                  ) -> dict[str, subprocess.Popen[str]]:
+    """The processes of a run started one by one, as on several hosts: the world
+    (listening on a free port of 127.0.0.1, waiting for a recorder), the recorder
+    writing to ``out`` and one agent per robot; by name (``world``, ``record``, ``1``)."""
+    from cslam.launcher import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    common = [f"--run={run}", "--log-level=warning"]
+    joiner = [*common, f"--connect={endpoint}", "--listen=tcp/127.0.0.1:0",
+              "--connect-timeout=30"]
+    started = {"world": procs.start("world", f"--scenario={scenario}", *world_options,
+                                    *common, f"--listen={endpoint}", "--expect-recorder",
+                                    f"--deadline={deadline_s:g}", run=run)}
+    started["record"] = procs.start("record", *joiner, f"--out={out}", "--quiet",
+                                    "--no-progress", run=run)
+    for k in robots:
+        started[str(k)] = procs.start("agent", f"--id={k}", *joiner,
+                                      f"--deadline={deadline_s:g}", run=run)
+    return started

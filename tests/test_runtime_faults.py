@@ -24,6 +24,7 @@ from tests.runtime_support import (
     pid_of,
     processes_of,
     rows,
+    start_by_hand,
     wait_until,
     write_scenario,
 )
@@ -141,3 +142,57 @@ def test_an_agent_killed_and_started_again_rejoins_in_a_fresh_frame_and_merges_b
     assert later, "the restarted robot 2 never merged back into robot 1's frame"
     assert float(later[-1]["pose_error"]) < 5.0  # and the merge is right
     assert processes_of(run) == []
+
+
+def test_when_the_world_dies_the_agents_stop_after_the_deadline_with_one_line(
+        procs: Processes, tmp_path: Path) -> None:
+    run, out = new_run_id(), tmp_path / "out"
+    scenario = write_pair(tmp_path / "pair.toml", steps=400)
+    deadline_s = 1.0
+    started = start_by_hand(procs, run, scenario, out, [1, 2], "--realtime", "--rate=4",
+                            deadline_s=deadline_s)
+    wait_until(lambda: len(rows(out)) >= 20, 60, "twenty rows")
+    started["world"].kill()
+    killed = time.monotonic()
+    for k in "12":
+        code, err = procs.finish(started[k], timeout_s=30)
+        assert code == 0, err
+        lines = err.strip().splitlines()
+        assert len(lines) == 1, err
+        assert f"robot {k}: the world of run {run} is gone before the end" in lines[0]
+    assert time.monotonic() - killed < deadline_s + 5
+    code, err = procs.finish(started["record"], timeout_s=30)
+    assert code == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["totals"]["rows"] == len(rows(out)) >= 20
+
+
+def test_a_recorder_started_again_fills_in_what_it_missed_and_writes_nothing_twice(
+        procs: Processes, tmp_path: Path) -> None:
+    run, out = new_run_id(), tmp_path / "out"
+    scenario = write_pair(tmp_path / "pair.toml", steps=160)
+    started = start_by_hand(procs, run, scenario, out, [1, 2], "--realtime", "--rate=4")
+    wait_until(lambda: len(rows(out)) >= 40, 60, "forty rows")
+    started["record"].kill()  # SIGKILL: maybe in the middle of a row
+    before = len(rows(out))
+    time.sleep(1.0)  # the run goes on without it: rows it must get back
+    again = procs.start("record", f"--run={run}", "--log-level=warning",
+                        f"--connect={option_of(started['world'].pid, 'listen')}",
+                        "--listen=tcp/127.0.0.1:0", f"--out={out}", "--resume", "--quiet",
+                        "--no-progress", run=run)
+    for name in ("world", "1", "2"):
+        assert procs.finish(started[name], timeout_s=60)[0] == 0
+    code, err = procs.finish(again, timeout_s=30)
+    assert code == 0, err
+    table = rows(out)
+    keys = [(int(r["timestep"]), int(r["robot"])) for r in table]
+    last = max(t for t, _ in keys)
+    assert last > before // 2 + 10  # the run went well past the restart
+    assert sorted(keys) == [(t, k) for t in range(last + 1) for k in (1, 2)]  # all, once
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["totals"]["rows"] == len(table)
+    assert summary["totals"]["duplicate_reports"] == 0
+    for k in (1, 2):
+        tum = (out / "trajectories" / f"robot{k}.est.tum").read_text().splitlines()
+        times = [float(line.split()[0]) for line in tum]
+        assert times == sorted(set(times)) and len(times) == last + 1

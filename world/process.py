@@ -2,9 +2,10 @@
 
 It owns the scenario and the clock. Per timestep it publishes the ground truth (for the
 recorder) and, to each robot's own key, only that robot's sensor data. It answers
-queries for each robot's ``AgentConfig`` (late agents fetch it) and for the run's
-``WorldInfo``. Before timestep 0 it waits for every robot's agent (and, if asked, a
-recorder) to be alive.
+queries for each robot's ``AgentConfig`` (late agents fetch it), for the run's
+``WorldInfo`` and for the ground truth published so far (a recorder started again).
+Before timestep 0 it waits for every robot's agent (and, if asked, a recorder) to be
+alive.
 
 Link drops: ``Control`` requests (`cslam drop`, `cslam restore`) come as queries on the
 control keys; each is validated, applied to the link strengths from the next timestep
@@ -33,7 +34,7 @@ import zenoh
 
 from protocol import WORLD_ID, Report, encode
 from protocol.accounting import ANY, Ledger
-from protocol.bus import Bus, Incoming, Presence, Request, decode_incoming
+from protocol.bus import Bus, History, Incoming, Presence, Request, decode_incoming
 from protocol.errors import ProtocolError
 from protocol.keys import (
     AGENT,
@@ -110,6 +111,7 @@ class WorldProcess:
         self.reported = {k: -1 for k in world.robot_ids}
         self._configs = {k: encode(world.agent_config(k)) for k in world.robot_ids}
         self._info = encode(world.info())
+        self.truths = History()  # for a recorder that missed them
         self.step_deadline_s = stepping.deadline_s * (world.scenario.consensus.iterations + 2)
         self._last_report = 0.0
         self._cut: frozenset[Cut] = frozenset()  # drops in force at the latest timestep
@@ -146,6 +148,7 @@ class WorldProcess:
         run = self.run_id
         self.bus.answer(robot_world_key(run, "*", CONFIG), self._answer_config)
         self.bus.answer(world_key(run, INFO), self._answer_info)
+        self.bus.answer(world_key(run, TRUTH), self._answer_truths)
         self.bus.subscribe(agent_key(run, "*", REPORT), REPORT)
         self.bus.take_requests(control_key(run, "*"), CONTROL)
         self.bus.watch(AGENT)
@@ -161,6 +164,10 @@ class WorldProcess:
             return
         query.reply(robot_world_key(self.run_id, key.robot, CONFIG), payload)
         self.ledger.sent([key.robot], "config", len(payload))
+
+    def _answer_truths(self, query: zenoh.Query) -> None:
+        for payload in self.truths.answer(query, world_key(self.run_id, TRUTH)):
+            self.ledger.replayed(ANY, "truth", len(payload))
 
     def _answer_info(self, query: zenoh.Query) -> None:
         query.reply(world_key(self.run_id, INFO), self._info)
@@ -197,6 +204,7 @@ class WorldProcess:
         self._cut = ws.cut
         payload = encode(ws.truth)
         self.bus.put(world_key(run, TRUTH), payload)
+        self.truths.add(ws.t, payload)
         self.ledger.sent([ANY], "truth", len(payload))
         for k, sense in ws.sensor.items():
             payload = encode(sense)
