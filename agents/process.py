@@ -73,7 +73,15 @@ from protocol import (
     peek,
 )
 from protocol.accounting import ANY, Ledger
-from protocol.bus import Bus, History, Incoming, Presence, decode_incoming
+from protocol.bus import (
+    STOP_POLL_S,
+    Bus,
+    History,
+    Incoming,
+    Presence,
+    decode_incoming,
+    signals_as_flag,
+)
 from protocol.keys import AGENT, CONFIG, STATS, WORLD, agent_key, robot_world_key
 from protocol.session import SessionError
 
@@ -148,29 +156,43 @@ class AgentProcess:
         self._progress: tuple[int, int, float] = (-1, 0, 0.0)  # timestep, iteration, when
 
     def run(self) -> None:
-        """Serve until the world leaves, then publish the traffic."""
+        """Serve until the world leaves, then publish the traffic. SIGINT and SIGTERM
+        end it (``KeyboardInterrupt``) once the timestep at hand is finished with the
+        messages that came and the traffic is published."""
         run = self.run_id
         self.bus.subscribe(robot_world_key(run, self.robot, SENSE), SENSE)
         self.bus.answer(agent_key(run, self.robot, CONSENSUS), self._answer)
         self.bus.answer(agent_key(run, self.robot, REPORT), self._answer_reports)
         self.bus.watch(AGENT)
         self.bus.announce(AGENT, self.robot)
-        while not self._done():
-            wake = min((d for d in (self.agent.deadline, self.gate.deadline(),
-                                    self._retry_at(), self._leave_by()) if d is not None),
-                       default=None)
-            ev = self.bus.next(None if wake is None else max(wake - time.monotonic(), 0.0))
-            if isinstance(ev, Incoming):
-                self._on_incoming(ev)
-            elif isinstance(ev, Presence):
-                self._on_presence(ev)
-            deadline = self.agent.deadline
-            if deadline is not None and time.monotonic() >= deadline:
-                self._handle(Deadline())
-            self._release_senses()
-            self._retry_if_stalled()
+        with signals_as_flag() as stopped:
+            while not self._done() and not stopped():
+                self._serve_one()
+            interrupted = stopped()
+        if interrupted:
+            t = self.agent.timestep
+            while self.agent.deadline is not None and self.agent.timestep == t:
+                self._handle(Deadline())  # the current row, with what came
         stats = self.ledger.stats(run, AGENT, self.robot, self.rejections)
         self.bus.put(agent_key(run, self.robot, STATS), encode(stats))
+        if interrupted:
+            raise KeyboardInterrupt
+
+    def _serve_one(self) -> None:
+        """Wait for the next event (or deadline) and handle it."""
+        wake = min((d for d in (self.agent.deadline, self.gate.deadline(),
+                                self._retry_at(), self._leave_by()) if d is not None),
+                   default=time.monotonic() + STOP_POLL_S)
+        ev = self.bus.next(min(max(wake - time.monotonic(), 0.0), STOP_POLL_S))
+        if isinstance(ev, Incoming):
+            self._on_incoming(ev)
+        elif isinstance(ev, Presence):
+            self._on_presence(ev)
+        deadline = self.agent.deadline
+        if deadline is not None and time.monotonic() >= deadline:
+            self._handle(Deadline())
+        self._release_senses()
+        self._retry_if_stalled()
 
     def _done(self) -> bool:
         """The world has left, and so has every neighbour of the last timestep, or it

@@ -75,6 +75,7 @@ class Request:
 
 BusEvent = Incoming | Presence | Request
 
+STOP_POLL_S = 0.2  # a loop under ``signals_as_flag`` waits this long at most per event
 FROM = "from"  # the query parameter of ``History``: the first timestep wanted
 
 

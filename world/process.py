@@ -24,9 +24,11 @@ others that the run is over.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,7 +36,16 @@ import zenoh
 
 from protocol import WORLD_ID, Report, encode
 from protocol.accounting import ANY, Ledger
-from protocol.bus import Bus, History, Incoming, Presence, Request, decode_incoming
+from protocol.bus import (
+    STOP_POLL_S,
+    Bus,
+    History,
+    Incoming,
+    Presence,
+    Request,
+    decode_incoming,
+    signals_as_flag,
+)
 from protocol.errors import ProtocolError
 from protocol.keys import (
     AGENT,
@@ -118,12 +129,25 @@ class WorldProcess:
         self._clock: tuple[int, float] | None = None  # latest timestep published, its time
         self._next_t = 0  # the next timestep to compute
         self._over = False  # the final timestep is computed
+        self._stopped: Callable[[], bool] = lambda: False  # SIGINT or SIGTERM came
 
     def run(self, bus: Bus) -> None:
-        """Serve, wait for the agents, step to the end, publish the traffic."""
+        """Serve, wait for the agents, step to the end, publish the traffic. SIGINT and
+        SIGTERM stop it between two events (``KeyboardInterrupt``), traffic published."""
         self.bus = bus
-        self._serve()
-        self._await_joiners()
+        with signals_as_flag() as self._stopped:
+            try:
+                self._serve()
+                self._await_joiners()
+                self._step_to_the_end()
+            finally:
+                if self.rejected:
+                    log.warning("run %s: rejected %d messages", self.run_id, self.rejected)
+                stats = self.ledger.stats(self.run_id, WORLD, WORLD_ID)
+                with contextlib.suppress(SessionError):
+                    self.bus.put(world_key(self.run_id, STATS), encode(stats))
+
+    def _step_to_the_end(self) -> None:
         period = self.world.scenario.sensor.period / self.stepping.rate
         start = time.monotonic()
         while (ws := self.world.step()) is not None:
@@ -137,10 +161,6 @@ class WorldProcess:
             if not self.alive:
                 log.warning("every agent has left; the run ends at timestep %d", ws.t)
                 break
-        if self.rejected:
-            log.warning("run %s: rejected %d messages", self.run_id, self.rejected)
-        stats = self.ledger.stats(self.run_id, WORLD, WORLD_ID)
-        self.bus.put(world_key(self.run_id, STATS), encode(stats))
 
     # --- set-up -------------------------------------------------------------------------
 
@@ -235,8 +255,11 @@ class WorldProcess:
             self._pump(left)
 
     def _pump(self, timeout_s: float) -> None:
-        """Handle the next event, waiting at most ``timeout_s``."""
-        ev = self.bus.next(max(timeout_s, 0.0))
+        """Handle the next event, waiting at most ``timeout_s``; raise
+        ``KeyboardInterrupt`` once asked to stop."""
+        if self._stopped():
+            raise KeyboardInterrupt
+        ev = self.bus.next(min(max(timeout_s, 0.0), STOP_POLL_S))
         if isinstance(ev, Presence):
             known = self.recorders if ev.role == RECORDER else self.alive
             if ev.role == AGENT and ev.ident not in self.reported:
