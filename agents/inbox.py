@@ -61,7 +61,7 @@ class Inbox:
         self._on_drop = on_drop
         self._nbrs: dict[int, frozenset[int]] = {}  # timestep -> neighbours in its data
         self._held: list[Envelope] = []
-        self._seen: set[tuple[int, str, int, int]] = set()
+        self._seen: set[tuple[int, str, int, int, int]] = set()
         self._open_from = -1  # timesteps before this one are closed
 
     def on_sense(self, t: int, neighbours: Iterable[int]) -> None:
@@ -82,8 +82,9 @@ class Inbox:
         return first
 
     def offer(self, env: Envelope) -> None:
-        """A message arrived; a second copy of one already offered is dropped."""
-        key = (env.sender, env.kind, env.t, env.iteration)
+        """A message arrived; a second copy of one already offered is dropped (the same
+        bytes: a forged message with a genuine one's header does not shadow it)."""
+        key = (env.sender, env.kind, env.t, env.iteration, hash(env.payload))
         if key in self._seen:
             self._drop(env, "duplicate")
             return

@@ -1,8 +1,9 @@
 """msgpack codec: a message is a map with the schema version, its kind and its fields;
 numpy arrays travel as ``[dtype, shape, raw bytes]``.
 
-``peek`` reads only a message's kind, sender, timestep and iteration, for routing; the
-message must still go through ``decode`` before anything uses it.
+``peek`` reads only a message's kind, sender, timestep and iteration, for routing (a
+payload over the size limit is refused before that too); the message must still go
+through ``decode`` before anything uses it.
 
 ``decode`` raises only ``ProtocolError``, whatever the bytes: too large (refused before
 any parsing), truncated, wrong version, unknown kind, missing or extra fields, wrong
@@ -141,6 +142,9 @@ _HEADER_FIELDS = ("kind", "sender", "t", "iteration")
 def peek(payload: bytes | bytearray | memoryview) -> Header:
     """Read the header fields of a message without unpacking its arrays or validating
     it; raise ``ProtocolError`` when they cannot be read."""
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise ProtocolError(f"payload of {len(payload)} bytes exceeds the limit of "
+                            f"{MAX_PAYLOAD_BYTES}")
     found: dict[str, Any] = {}
     try:
         unpacker = msgpack.Unpacker(raw=False, max_buffer_size=max(len(payload), 1))

@@ -6,7 +6,7 @@ import numpy as np
 
 from agents.particles import ParticleSet
 from agents.se2 import wrap_angle
-from protocol import AgentConfig, ConsensusMsg, SensorData
+from protocol import AgentConfig, ConsensusMsg, Report, SensorData
 
 I32 = np.int32
 
@@ -87,3 +87,19 @@ def scenario_text(robots: int = 2, steps: int = 40, seed: int = 1, method: str =
         lines.append(f"[[robots]]\nid = {k + 1}\nstart = {list(start)}\nwaypoints = {wps}\n"
                      "loops = 1")
     return "\n\n".join(lines) + "\n"
+
+
+def report_msg(sender: int = 1, t: int = 0, **overrides: object) -> Report:
+    """A report with a small map and no traffic."""
+    fields: dict[str, object] = dict(
+        run="test", sender=sender, t=t, time=0.2 * t, mode="single", frame=sender,
+        transform=np.zeros(3), pose=np.array([1.0, 2.0, 0.1]),
+        map_means=np.array([[3.0, 4.0], [5.0, -1.0]]),
+        map_covs=np.array([[0.5, 0.0, 0.5], [0.4, 0.1, 0.3]]),
+        map_labels=np.array([0, 1], np.int64), nbr_ids=np.zeros(0, I32),
+        nbr_types=np.zeros(0, np.int8), nbr_strength=np.zeros(0), iterations=0,
+        compute_ms=1.0, wait_ms=0.0, bytes_sent=0, bytes_recv=0, msgs_sent=0, msgs_recv=0,
+        peer_ids=np.zeros(0, I32), peer_bytes_sent=np.zeros(0, np.int64),
+        peer_bytes_recv=np.zeros(0, np.int64), rejected=0, rejections=())
+    fields.update(overrides)
+    return Report(**fields)  # type: ignore[arg-type]
