@@ -7,6 +7,9 @@ multicast scouting is off unless the config file says otherwise; gossip scouting
 by default) lets the peers that connect to the world find each other and link up
 directly, which they must: peers do not relay for each other (DESIGN.md section 8).
 
+A user and password for Zenoh's authentication come from the environment
+(``CSLAM_ZENOH_USER``, ``CSLAM_ZENOH_PASSWORD``), not the command line.
+
 Every ``--connect`` endpoint must answer within ``--connect-timeout`` seconds, else
 ``open_session`` raises ``SessionError`` with a one-line reason instead of waiting
 forever.
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 from pathlib import Path
 from typing import Any
@@ -23,6 +27,8 @@ from typing import Any
 import zenoh
 
 DEFAULT_CONNECT_TIMEOUT_S = 5.0
+# User/password authentication (``transport/auth/usrpwd``), kept off the command line.
+USER_ENV, PASSWORD_ENV = "CSLAM_ZENOH_USER", "CSLAM_ZENOH_PASSWORD"
 _RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
 
 
@@ -82,6 +88,12 @@ def build_config(connect: list[str], listen: list[str], file: Path | None = None
         config = zenoh.Config.from_file(str(file)) if file is not None else zenoh.Config()
     except zenoh.ZError as err:
         raise SessionError(f"zenoh config {file}: {zenoh_reason(err)}") from None
+    user, password = os.environ.get(USER_ENV), os.environ.get(PASSWORD_ENV)
+    if user or password:
+        if not (user and password):
+            raise SessionError(f"set both {USER_ENV} and {PASSWORD_ENV}, or neither")
+        _insert(config, "transport/auth/usrpwd/user", user)
+        _insert(config, "transport/auth/usrpwd/password", password)
     if _unset(config, "mode"):
         _insert(config, "mode", "peer")
     if _unset(config, "scouting/multicast/enabled"):
@@ -119,7 +131,9 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
         reason = zenoh_reason(err)
         if "Unable to connect" in reason:
             timeout = (_get(config, "connect/timeout_ms") or 0) / 1000
+            auth = "" if _unset(config, "transport/auth/usrpwd/user") else \
+                " and does it accept the user " + str(_get(config, "transport/auth/usrpwd/user"))
             raise SessionError(f"cannot connect to {endpoints}: no answer within "
-                               f"{timeout:g} s (is the world running and listening there?)"
-                               ) from None
+                               f"{timeout:g} s (is the world running and listening there"
+                               f"{auth}?)") from None
         raise SessionError(f"cannot open a zenoh session: {reason}") from None

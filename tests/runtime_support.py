@@ -14,7 +14,7 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Self
@@ -114,12 +114,15 @@ class Processes:
             for pid in processes_of(run):
                 os.kill(pid, signal.SIGKILL)
 
-    def start(self, *args: str, run: str) -> subprocess.Popen[str]:
-        """Start ``cslam <args>`` of run ``run``, its output captured."""
+    def start(self, *args: str, run: str, env: dict[str, str] | None = None,
+              prefix: Sequence[str] = ()) -> subprocess.Popen[str]:
+        """Start ``cslam <args>`` of run ``run``, its output captured, with ``env``
+        added to the environment and the command after ``prefix`` (e.g. ``ip netns
+        exec NAME``)."""
         self.runs.append(run)
-        proc = subprocess.Popen(cslam(*args), stdin=subprocess.DEVNULL,
+        proc = subprocess.Popen([*prefix, *cslam(*args)], stdin=subprocess.DEVNULL,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                start_new_session=True)
+                                start_new_session=True, env={**os.environ, **(env or {})})
         self.started.append(proc)
         return proc
 
