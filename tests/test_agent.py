@@ -13,6 +13,7 @@ from agents.agent import (
     SENSE,
     Agent,
     Deadline,
+    PeerJoined,
     PeerLeft,
     Phase,
     Received,
@@ -21,6 +22,7 @@ from agents.agent import (
 from agents.se2 import compose
 from cslam.driver import LocalNetwork
 from protocol import ConsensusMsg, Report, SensorData, decode, encode
+from protocol.messages import FRAME_STRIDE, frame_id, frame_origin
 from tests.factories import agent_config, scenario_text, sensor_data
 from world.scenario import parse_scenario
 from world.simulation import World
@@ -70,6 +72,26 @@ def test_with_a_neighbour_it_publishes_and_waits_until_the_deadline() -> None:
     rep = report_of(out)
     assert rep.mode == "single" and rep.wait_ms == pytest.approx(2500.0)
     assert agent.phase is Phase.IDLE
+
+
+def test_a_neighbour_that_left_and_came_back_is_waited_for_again() -> None:
+    agent = Agent(agent_config(method="posterior", iterations=3), deadline_s=2.0)
+    agent.handle(PeerLeft(2), 0.0)
+    report_of(sense(agent, 0, nbrs=(2,)))  # not waited for: done at once
+    agent.handle(PeerJoined(2), 1.0)  # robot 2's agent started again
+    out = sense(agent, 1, nbrs=(2,), now=1.0)
+    assert only(out, CONSENSUS) and not only(out, REPORT)
+    assert agent.phase is Phase.ITERATING  # waiting for the new robot 2
+    agent.handle(PeerJoined(3), 1.5)  # a robot that never left: nothing changes
+    assert agent.phase is Phase.ITERATING
+
+
+def test_a_robot_started_mid_run_is_in_a_frame_of_its_own() -> None:
+    agent = Agent(agent_config(robot=3))
+    assert report_of(sense(agent, 57)).frame == frame_id(3, 57) == 3 + 57 * FRAME_STRIDE
+    assert frame_origin(frame_id(3, 57)) == (3, 57)
+    assert frame_id(3, 0) == 3  # from the start: its robot id, as always
+    assert report_of(sense(agent, 58)).frame == frame_id(3, 57)  # kept
 
 
 def test_bad_messages_are_rejected_with_a_reason_and_counted() -> None:

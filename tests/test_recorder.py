@@ -448,3 +448,44 @@ def test_rows_without_ground_truth_have_no_pose_error_and_no_truth_line(
     errors = [float(r["pose_error"]) for r in rows if r["pose_error"]]
     assert summary["robots"]["1"]["ate_rmse_m"] == pytest.approx(
         math.sqrt(np.mean(np.square(errors))))
+
+
+def test_a_report_in_the_fresh_frame_of_a_restarted_robot_is_mapped_from_its_restart(
+        tmp_path: Path) -> None:
+    """Robot 2 started again at timestep 2: its frame's origin is its true pose at 1."""
+    from protocol.messages import frame_id
+
+    with Recorder(tmp_path) as rec:
+        rec.on_world(world_info())
+        rec.on_truth(truth(1, [[10.0, 24.0, HALF_PI], [40.0, 30.0, HALF_PI]]))
+        rep = report(2, 2, [1.0, 0.0, 0.0], frame=frame_id(2, 2))
+        rec.on_report(rep)  # waits for the truth of 2
+        assert rec.rows_written == 0
+        rec.on_truth(truth(2, [[13.0, 29.0, HALF_PI], [40.0, 31.0, HALF_PI]]))
+    (row,) = read_rows(tmp_path)
+    assert int(row["frame"]) == frame_id(2, 2)
+    # (1, 0) in a frame at (40, 30) facing +y is (40, 31): exactly the true pose
+    assert float(row["pose_error"]) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_resumed_recorder_appends_and_writes_no_row_twice(tmp_path: Path) -> None:
+    first = Recorder(tmp_path)
+    first.on_world(world_info())
+    for t in (0, 1):
+        first.on_truth(TRUTHS[t])
+        first.on_report(report(1, t, [0.0, 0.0, 0.0]))
+    first._metrics.write("2,0.4,1,posterior,sin")  # killed in the middle of a row
+    for f in (first._metrics, first._events, *first._tum[1]):
+        f.close()  # as the kernel does for a killed process
+    with Recorder(tmp_path, resume=True) as again:
+        assert again.rows_written == 2 and again.resume_from() == 1
+        again.on_world(world_info())
+        for t in (1, 2):
+            again.on_truth(TRUTHS[t])
+            again.on_report(report(1, t, [0.0, 0.0, 0.0]))  # t = 1: a repeat
+        summary = again.close()
+    steps = [int(r["timestep"]) for r in read_rows(tmp_path)]
+    assert steps == [0, 1, 2]
+    assert summary["totals"]["rows"] == 3 and summary["totals"]["duplicate_reports"] == 1
+    lines = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert lines[0] == HEADER and len(lines) == 4
