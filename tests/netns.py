@@ -5,17 +5,19 @@ real link cuts (`ip link set DEV down`) between processes of a run.
 namespace per name and one veth pair per link, each link its own /24 of 10.231.0.0/16;
 ``address("a1", "a2")`` is a1's address on its link to a2, ``exec_prefix("a1")`` the
 command prefix that runs a process inside a1, and ``set_link("a1", "a2", up=False)``
-cuts the link. Needs root (CAP_NET_ADMIN) and the ``ip`` command: ``unavailable()``
-says why not, for a skip.
-"""
+cuts the link. ``mesh`` and ``start_in_namespaces`` lay out a whole run. Needs root
+(CAP_NET_ADMIN) and the ``ip`` command: ``unavailable()`` says why not, for a skip."""
 
 from __future__ import annotations
 
 import shutil
 import subprocess
 import uuid
+from pathlib import Path
 from types import TracebackType
 from typing import Self
+
+from tests.runtime_support import Processes
 
 _SUBNET = "10.231"
 
@@ -92,3 +94,61 @@ class Network:
         for me, other in ((a, b), (b, a)):
             _ip("-n", self.ns[me], "link", "set", self._dev[(me, other)],
                 "up" if up else "down")
+
+
+def mesh(robots: list[int]) -> Network:
+    """Namespace ``w`` (for the world and the recorder) and ``a<k>`` per robot; each
+    agent linked to ``w`` and to every other agent."""
+    agents = [f"a{k}" for k in robots]
+    links = [("w", a) for a in agents]
+    links += [(a, b) for i, a in enumerate(agents) for b in agents[i + 1:]]
+    return Network(["w", *agents], links)
+
+
+def start_in_namespaces(procs: Processes, net: Network, run: str, scenario: Path,
+                        out: Path, zenoh_config: Path, robots: list[int],
+                        *world_options: str, deadline_s: float
+                        ) -> tuple[dict[str, subprocess.Popen[str]], list[str]]:
+    """A run in the namespaces of ``mesh(robots)``: world and recorder in ``w``, agent k
+    in ``a<k>``, every process listening only on its links' addresses. The agents
+    connect to the world and to each other (peers found by gossip alone are not linked
+    again after a cut); the recorder finds them by gossip. Returns the processes (by
+    name: ``world``, ``record``, ``1``, ...) and the world's endpoints."""
+    from cslam.launcher import free_port
+
+    port, rec_port = free_port(), free_port()
+    agent_port = {k: free_port() for k in robots}
+    common = [f"--run={run}", "--log-level=warning", f"--zenoh-config={zenoh_config}",
+              "--connect-timeout=30"]
+    on_w = [net.address("w", f"a{k}") for k in robots]
+    world = [f"tcp/{a}:{port}" for a in on_w]
+    started = {"world": procs.start(
+        "world", f"--scenario={scenario}", *world_options, *common, "--expect-recorder",
+        f"--deadline={deadline_s:g}", *(f"--listen={e}" for e in world),
+        f"--listen=tcp/127.0.0.1:{port}", run=run, prefix=net.exec_prefix("w"))}
+    started["record"] = procs.start(
+        "record", *common, f"--connect=tcp/127.0.0.1:{port}", f"--out={out}", "--quiet",
+        "--no-progress", *(f"--listen=tcp/{a}:{rec_port}" for a in on_w), run=run,
+        prefix=net.exec_prefix("w"))
+    for k in robots:
+        me = f"a{k}"
+        peers = [f"--connect=tcp/{net.address(f'a{j}', me)}:{agent_port[j]}"
+                 for j in robots if j != k]
+        listen = [f"--listen=tcp/{net.address(me, f'a{j}')}:{agent_port[k]}"
+                  for j in robots if j != k]
+        started[str(k)] = procs.start(
+            "agent", f"--id={k}", *common, f"--deadline={deadline_s:g}",
+            f"--connect=tcp/{net.address('w', me)}:{port}", *peers, *listen, run=run,
+            prefix=net.exec_prefix(me))
+    return started, world
+
+
+# A short link lease, so that a peer behind a cut link is known to be gone within 1 s;
+# and connect endpoints tried again and again (they may not listen yet, or the link to
+# them may be down): Zenoh then links up again as soon as it can.
+ZENOH_CONFIG = """{
+  transport: { link: { tx: { lease: 1000, keep_alive: 4 } } },
+  connect: { exit_on_failure: false, timeout_ms: 30000,
+             retry: { period_init_ms: 250, period_max_ms: 500, period_increase_factor: 2 } },
+}
+"""
