@@ -65,6 +65,10 @@ from protocol.messages import frame_id
 # tentative (possibly spurious) landmarks stay local until confirmed.
 SHARE_MIN_COUNT = 3
 
+# Reasons of rejected messages a report carries at most (all are counted): a flood of
+# bad messages must not make the report too large to send.
+MAX_REASONS = 100
+
 # Variance standing for "not measured" (a heading a detection does not give).
 UNKNOWN_VARIANCE = 1e6
 
@@ -208,7 +212,8 @@ class Agent:
         self._inbox: dict[tuple[int, int, int], ConsensusMsg] = {}  # (t, sender, it)
         self._done: dict[tuple[int, int], int] = {}  # (t, sender) -> iteration
         self._traffic: dict[int, Traffic] = {}
-        self._rejections: list[str] = []
+        self._rejections: list[str] = []  # the first MAX_REASONS of this timestep
+        self._rejected = 0
         self._compute_s = 0.0
         self._mark = 0.0
         self.left: set[int] = set()
@@ -255,7 +260,9 @@ class Agent:
         return out
 
     def _reject(self, sender: int | str, reason: str) -> None:
-        self._rejections.append(f"{sender}: {reason}")
+        self._rejected += 1
+        if len(self._rejections) < MAX_REASONS:
+            self._rejections.append(f"{sender}: {reason}")
 
     def _on_sense(self, ev: Received, now: float, out: list[Send]) -> None:
         try:
@@ -636,6 +643,7 @@ class Agent:
         out.append(Send(REPORT, encode(self._report(step, traffic)), ()))
         self._compute_s = 0.0
         self._rejections = []
+        self._rejected = 0
         self._finished_t = t
         self._step = None
         self.phase = Phase.IDLE
@@ -664,4 +672,4 @@ class Agent:
             peer_ids=np.array(peers, dtype=np.int32),
             peer_bytes_sent=np.array([traffic.sent.get(p, 0) for p in peers], dtype=np.int64),
             peer_bytes_recv=np.array([traffic.recv.get(p, 0) for p in peers], dtype=np.int64),
-            rejected=len(self._rejections), rejections=tuple(self._rejections))
+            rejected=self._rejected, rejections=tuple(self._rejections))

@@ -88,6 +88,7 @@ from protocol.session import SessionError
 log = logging.getLogger("cslam.agent")
 
 INVALID = "invalid"  # ledger kind of a payload whose header cannot be read
+MAX_STATS_REASONS = 1000  # reasons of refused reports kept for the traffic stats
 
 
 class Recent:
@@ -220,7 +221,8 @@ class AgentProcess:
             except ProtocolError as err:
                 log.warning("robot %d rejected a report of robot %d: %s", self.robot,
                             sender, err)
-                self.rejections.append(f"{sender}: report: {err}")
+                if len(self.rejections) < MAX_STATS_REASONS:  # a flood is logged, not kept
+                    self.rejections.append(f"{sender}: report: {err}")
                 return
             self.gate.reported(sender, rep.t)
             return
