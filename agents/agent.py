@@ -9,7 +9,8 @@ code runs under the one-process driver and inside the networked agent process.
 Per timestep: single-robot FastSLAM on the robot's own data; then, with radio
 neighbours and a multi-robot method, consensus iterations: publish the particle set,
 wait (up to a deadline) for every neighbour's set of the same (timestep, iteration),
-and apply them all at once in a fixed order (descending signal strength, then id).
+and apply them all at once in a fixed order (descending signal strength, then id). A
+neighbour that misses a deadline is not waited for again in that timestep.
 """
 
 from __future__ import annotations
@@ -169,6 +170,11 @@ class Step:
     # pair of robots along together.
     pose_fused: set[int] = field(default_factory=set)
     detected: set[int] = field(default_factory=set)  # peers whose detections were used
+    # Peers that missed a deadline of this timestep (hung, or cut off while their token
+    # is still seen): their messages are used if they come, but not waited for again
+    # until the next timestep, so that a silent peer costs one deadline, not one per
+    # iteration.
+    missed: set[int] = field(default_factory=set)
 
 
 def detection_covariance(det: np.ndarray, detector_heading: float,
@@ -376,15 +382,18 @@ class Agent:
         """Neighbours whose message of the current iteration is still to come."""
         t, it = step.sense.t, step.iteration
         return [j for j in step.neighbours
-                if j not in self.left and self._done.get((t, j), it) >= it
-                and (t, j, it) not in self._inbox]
+                if j not in self.left and j not in step.missed
+                and self._done.get((t, j), it) >= it and (t, j, it) not in self._inbox]
 
     def _advance(self, now: float, out: list[Send], force: bool = False) -> None:
         while self.phase is Phase.ITERATING:
             step = self._step
             assert step is not None
-            if self._expected(step) and not force:
+            expected = self._expected(step)
+            if expected and not force:
                 return
+            if force:  # who missed the deadline is not waited for again in this timestep
+                step.missed.update(expected)
             force = False
             step.wait_s += max(0.0, now - step.wait_start)
             if self._iterate(step):

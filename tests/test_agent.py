@@ -63,15 +63,18 @@ def test_with_a_neighbour_it_publishes_and_waits_until_the_deadline() -> None:
     cm = decode(msg.payload)
     assert isinstance(cm, ConsensusMsg) and (cm.t, cm.iteration, cm.change) == (0, 1, -1.0)
     assert agent.phase is Phase.ITERATING and agent.deadline == pytest.approx(12.0)
-    # Nothing came: at the deadline it goes on alone, to iteration 2.
+    # Nothing came: at the deadline it goes on alone, through iterations 2 and 3
+    # without waiting again for the neighbour that missed it.
     out = agent.handle(Deadline(), 12.0)
-    (msg,) = only(out, CONSENSUS)
-    assert decode(msg.payload).iteration == 2
-    # A neighbour that left is not waited for: the loop ends at once.
-    out = agent.handle(PeerLeft(2), 12.5)
+    assert [decode(m.payload).iteration for m in only(out, CONSENSUS)] == [2, 3]
     rep = report_of(out)
-    assert rep.mode == "single" and rep.wait_ms == pytest.approx(2500.0)
+    assert rep.mode == "single" and rep.wait_ms == pytest.approx(2000.0)
     assert agent.phase is Phase.IDLE
+    # The next timestep waits for it again; a neighbour that left is not waited for.
+    sense(agent, 1, nbrs=(2,), now=13.0)
+    assert agent.deadline == pytest.approx(15.0)
+    rep = report_of(agent.handle(PeerLeft(2), 13.5))
+    assert rep.mode == "single" and rep.wait_ms == pytest.approx(500.0)
 
 
 def test_a_neighbour_that_left_and_came_back_is_waited_for_again() -> None:
