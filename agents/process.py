@@ -79,6 +79,7 @@ from protocol.bus import (
     History,
     Incoming,
     Presence,
+    RejectionLog,
     decode_incoming,
     signals_as_flag,
 )
@@ -148,6 +149,7 @@ class AgentProcess:
         self._unqueried: dict[int, int] = {}  # subscribed, not yet visible: robot -> from t
         self._visible: set[int] = set()  # agents whose token this process sees
         self.rejections: list[str] = []  # neighbours' reports this shell refused
+        self._log_rejected = RejectionLog(log)
         self._last_sense = -1
         self._final = False  # the world's data of the final timestep came
         self._world_gone_at: float | None = None
@@ -219,7 +221,7 @@ class AgentProcess:
             try:
                 rep: Report = decode_incoming(ev, Report, self.run_id)
             except ProtocolError as err:
-                log.warning("robot %d rejected a report of robot %d: %s", self.robot,
+                self._log_rejected("robot %d rejected a report of robot %d: %s", self.robot,
                             sender, err)
                 if len(self.rejections) < MAX_STATS_REASONS:  # a flood is logged, not kept
                     self.rejections.append(f"{sender}: report: {err}")

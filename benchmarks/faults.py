@@ -30,6 +30,7 @@ import csv
 import itertools
 import os
 import random
+import shutil
 import signal
 import statistics
 import subprocess
@@ -144,11 +145,12 @@ class Outcome:
     note: str = ""
 
 
-def lost_rows(out: Path, live: list[int]) -> int:
+def lost_rows(out: Path, live: list[int], upto: int | None = None) -> int:
     """Rows missing or repeated for robots that were alive throughout: each should have
-    one row per timestep up to the last one written."""
+    one row per timestep up to the last one written (or ``upto``)."""
     table = rows(out)
-    last = max((int(r["timestep"]) for r in table), default=-1)
+    last = max((int(r["timestep"]) for r in table), default=-1) if upto is None else upto
+    table = [r for r in table if int(r["timestep"]) <= last]
     lost = 0
     for k in live:
         steps = [int(r["timestep"]) for r in table if r["robot"] == str(k)]
@@ -201,6 +203,9 @@ class Run:
         return codes
 
 
+KEEP: list[Path] = []  # --keep: where to copy each run's results folder
+
+
 def with_run(steps: int, deadline_s: float, body: Callable[[Run], Outcome]) -> Outcome:
     with tempfile.TemporaryDirectory(prefix="cslam-faults-") as tmp, Processes() as procs:
         run = Run(procs, Path(tmp), steps, deadline_s)
@@ -210,6 +215,10 @@ def with_run(steps: int, deadline_s: float, body: Callable[[Run], Outcome]) -> O
         finally:
             if run.observer is not None and run.observer.poll() is None:
                 run.observer.kill()
+            for keep in KEEP:
+                if run.out.exists():
+                    shutil.copytree(run.out, keep / f"{getattr(body, '__name__', 'run')}-"
+                                    f"{run.run}")
 
 
 def fault_time(run: Run) -> tuple[float, int]:
@@ -251,8 +260,12 @@ def world_kill(run: Run) -> Outcome:
     record = run.procs.finish(run.started.pop("record"), 60)[0]
     run.finish()
     ok = all(c == 0 for c in codes.values()) and record == 0
-    return Outcome("world kill", "-", lost_rows(run.out, ROBOTS), "no (world killed)",
-                   f"agents and recorder exit {'0' if ok else codes} within {took:.1f} s")
+    last = max(int(r["timestep"]) for r in rows(run.out))
+    # the world may die while it publishes its last timestep: not every robot got it
+    return Outcome("world kill", "-", lost_rows(run.out, ROBOTS, last - 1),
+                   "no (world killed)",
+                   f"agents and recorder exit {'0' if ok else codes} within {took:.1f} s; "
+                   f"rows counted up to the timestep before the world's last ({last})")
 
 
 def recorder_restart(run: Run) -> Outcome:
@@ -393,6 +406,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=240)
     parser.add_argument("--deadline", type=float, default=2.0,
                         help="the consensus deadline of every process (s)")
+    parser.add_argument("--keep", type=Path, help="copy each run's results folder there")
+    parser.add_argument("--only", help="comma-separated faults to run (baseline always): "
+                        "sigkill,sigstop,world,recorder,veth,fuzz")
     parser.add_argument("--observe", nargs=2, metavar=("RUN", "OUT"), help=argparse.SUPPRESS)
     parser.add_argument("--connect", action="append", default=[], help=argparse.SUPPRESS)
     parser.add_argument("--listen", action="append", default=[], help=argparse.SUPPRESS)
@@ -401,6 +417,10 @@ def main() -> None:
         observe(args.connect, args.listen, args.observe[0], Path(args.observe[1]))
         return
     steps, deadline = args.steps, args.deadline
+    if args.keep is not None:
+        args.keep.mkdir(parents=True, exist_ok=True)
+        KEEP.append(args.keep)
+    only = set(args.only.split(",")) if args.only else None
     outcomes: list[Outcome] = []
     with tempfile.TemporaryDirectory(prefix="cslam-clean-") as keep:
         clean = Path(keep)
@@ -412,16 +432,19 @@ def main() -> None:
             timing["wall"] = time.monotonic() - started
             return outcome
 
-        for name, body in [("baseline", clean_run), ("sigkill", agent_sigkill),
-                           ("sigstop", agent_sigstop), ("world", world_kill),
-                           ("recorder", recorder_restart)]:
-            print(f"... {name}", file=sys.stderr, flush=True)
-            outcomes.append(with_run(steps, deadline, body))
-        print("... veth", file=sys.stderr, flush=True)
-        outcomes.append(veth_down(steps, deadline, 10.0))
-        print("... fuzz", file=sys.stderr, flush=True)
-        outcomes.append(with_run(steps, deadline, lambda run: fuzz(
-            run, clean, FUZZ_MESSAGES, 0.8 * timing["wall"])))
+        faults: list[tuple[str, Callable[[], Outcome]]] = [
+            ("baseline", lambda: with_run(steps, deadline, clean_run)),
+            ("sigkill", lambda: with_run(steps, deadline, agent_sigkill)),
+            ("sigstop", lambda: with_run(steps, deadline, agent_sigstop)),
+            ("world", lambda: with_run(steps, deadline, world_kill)),
+            ("recorder", lambda: with_run(steps, deadline, recorder_restart)),
+            ("veth", lambda: veth_down(steps, deadline, 10.0)),
+            ("fuzz", lambda: with_run(steps, deadline, lambda run: fuzz(
+                run, clean, FUZZ_MESSAGES, 0.8 * timing["wall"])))]
+        for name, go in faults:
+            if name == "baseline" or only is None or name in only:
+                print(f"... {name}", file=sys.stderr, flush=True)
+                outcomes.append(go())
     print(f"paper scenario, 4 robots, {steps} timesteps, lock-step, deadline {deadline:g} s")
     print(table(outcomes))
 

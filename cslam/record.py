@@ -31,7 +31,15 @@ import zenoh
 from cslam.recorder import Recorder, Row
 from protocol import GroundTruth, ProcessStats, ProtocolError, Report, WorldInfo, decode, encode
 from protocol.accounting import ANY, Ledger
-from protocol.bus import FROM, Bus, Incoming, Presence, decode_incoming, signals_as_flag
+from protocol.bus import (
+    FROM,
+    Bus,
+    Incoming,
+    Presence,
+    RejectionLog,
+    decode_incoming,
+    signals_as_flag,
+)
 from protocol.keys import (
     AGENT,
     EVENTS,
@@ -71,6 +79,7 @@ class RecordProcess:
         self._join_timeout_s = join_timeout_s
         self._on_progress = on_progress
         self.ledger = Ledger()
+        self._log_rejected = RejectionLog(log)
         self.recorder: Recorder | None = None
         self.out_dir: Path | None = None
         self._early: list[Callable[[Recorder], None]] = []  # calls until the world info
@@ -83,6 +92,7 @@ class RecordProcess:
         self._steps = 0
         self._newest = -1
         self._rows: list[Row] = []  # written since the last Metrics published
+        self._taken: dict[tuple[int, int], bool] = {}  # (robot, t) -> came replayed
         self._rows_due = 0.0  # when they may be published
 
     def run(self) -> dict[str, Any] | None:
@@ -155,6 +165,8 @@ class RecordProcess:
                 self._awaited = {(WORLD, 0)} | {(AGENT, k) for k in self._agents}
         elif ev.alive:
             self._agents.add(ev.ident)
+            if self.recorder is not None:
+                self._ask_reports(ev.ident)
         else:
             self._agents.discard(ev.ident)
 
@@ -171,9 +183,19 @@ class RecordProcess:
         recorder = self._make_recorder(self._out or self._name_out(info))
         recorder.on_world(info)
         # What was published before this recorder was there (it was started again):
-        since = {FROM: str(recorder.resume_from())}
-        self.bus.query(world_key(self.run_id, TRUTH), _REPLAY[TRUTH], since)
-        self.bus.query(agent_key(self.run_id, "*", REPORT), _REPLAY[REPORT], since)
+        self.bus.query(world_key(self.run_id, TRUTH), _REPLAY[TRUTH], self._since())
+        for k in sorted(self._agents):
+            self._ask_reports(k)
+
+    def _since(self) -> dict[str, str]:
+        assert self.recorder is not None
+        return {FROM: str(self.recorder.resume_from())}
+
+    def _ask_reports(self, robot: int) -> None:
+        """Ask robot ``robot``'s agent for the reports it published that this recorder
+        may have missed (once its token is seen, the agent is linked to this process:
+        peers do not relay, so a query of all agents at once could miss some)."""
+        self.bus.query(agent_key(self.run_id, robot, REPORT), _REPLAY[REPORT], self._since())
 
     def _make_recorder(self, out: Path) -> Recorder:
         self.out_dir = out
@@ -196,7 +218,7 @@ class RecordProcess:
                 raise ProtocolError(f"stats of a {msg.role} on a key of the {ev.key.area}")
         except ProtocolError as err:
             reason = f"{channel}: {err}"
-            log.warning("rejected a message from %s: %s", sender, reason)
+            self._log_rejected("rejected a message from %s: %s", sender, reason)
             self._later(lambda r: r.event("rejected", role=RECORDER, peer=sender,
                                           reason=reason))
             return
@@ -211,10 +233,15 @@ class RecordProcess:
             self._later(lambda r: r.on_stats(msg))
         elif isinstance(msg, GroundTruth):
             self._later(lambda r: r.on_truth(msg))
-        elif not (replay and self.recorder is not None
-                  and self.recorder.has_row(msg.sender, msg.t)):  # a replayed repeat
-            self._later(lambda r: r.on_report(msg))
-            self._progress(msg.t)
+        else:
+            key = (msg.sender, msg.t)
+            before = self._taken.get(key)  # how it came before: replayed or not
+            self._taken[key] = replay or bool(before)
+            if before is not None and (replay or before):
+                return  # the same report live and replayed: not a repeat
+            if not (replay and self.recorder is not None and self.recorder.has_row(*key)):
+                self._later(lambda r: r.on_report(msg))
+                self._progress(msg.t)
 
     # --- what the recorder publishes ----------------------------------------------------
 

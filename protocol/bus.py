@@ -306,6 +306,24 @@ class Bus:
             raise SessionError(f"cannot publish on {key}: {zenoh_reason(err)}") from None
 
 
+class RejectionLog:
+    """Logs rejected messages: the first ``first`` in full, then one line per ``every``
+    (a flood of bad messages must not flood the log, nor block a process on a full
+    stderr pipe)."""
+
+    def __init__(self, logger: logging.Logger, first: int = 20, every: int = 1000) -> None:
+        self._log, self._first, self._every = logger, first, every
+        self.count = 0
+
+    def __call__(self, text: str, *args: object) -> None:
+        self.count += 1
+        if self.count <= self._first:
+            self._log.warning(text, *args)
+        elif self.count % self._every == 0:
+            self._log.warning("%d messages rejected so far (only the first %d logged)",
+                              self.count, self._first)
+
+
 def decode_incoming(ev: Incoming | Request, expect: type, run: str) -> Any:
     """Decode and validate ``ev`` as a message of type ``expect`` of run ``run`` whose
     sender id is the robot id of its key; raise ``ProtocolError`` otherwise."""

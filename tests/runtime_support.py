@@ -7,17 +7,19 @@ off (the runtime's default).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Self
+from typing import IO, Self
 
 Robot = tuple[int, tuple[float, float, float], list[tuple[float, float]]]
 
@@ -100,6 +102,8 @@ class Processes:
     def __init__(self) -> None:
         self.started: list[subprocess.Popen[str]] = []
         self.runs: list[str] = []
+        self._output: dict[int, tuple[IO[str], IO[str]]] = {}  # pid -> stdout, stderr
+        self._files = contextlib.ExitStack()
 
     def __enter__(self) -> Self:
         return self
@@ -109,7 +113,8 @@ class Processes:
         for proc in self.started:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
-            proc.communicate()
+            proc.wait()
+        self._files.close()
         for run in self.runs:
             for pid in processes_of(run):
                 os.kill(pid, signal.SIGKILL)
@@ -120,16 +125,23 @@ class Processes:
         added to the environment and the command after ``prefix`` (e.g. ``ip netns
         exec NAME``)."""
         self.runs.append(run)
+        # Output to files, not pipes: a process that writes much (a flood of warnings)
+        # must not block on a pipe nobody reads yet.
+        out, err = (self._files.enter_context(tempfile.TemporaryFile("w+"))  # noqa: SIM115
+                    for _ in "12")
         proc = subprocess.Popen([*prefix, *cslam(*args)], stdin=subprocess.DEVNULL,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                start_new_session=True, env={**os.environ, **(env or {})})
+                                stdout=out, stderr=err, text=True, start_new_session=True,
+                                env={**os.environ, **(env or {})})
         self.started.append(proc)
+        self._output[proc.pid] = (out, err)
         return proc
 
     def finish(self, proc: subprocess.Popen[str], timeout_s: float) -> tuple[int, str]:
         """Wait for ``proc``; return its exit code and its stderr."""
-        _, err = proc.communicate(timeout=timeout_s)
-        return proc.returncode, err
+        proc.wait(timeout=timeout_s)
+        err = self._output[proc.pid][1]
+        err.seek(0)
+        return proc.returncode, err.read()
 
 
 def pid_of(run: str, marker: str) -> int:

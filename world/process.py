@@ -42,6 +42,7 @@ from protocol.bus import (
     History,
     Incoming,
     Presence,
+    RejectionLog,
     Request,
     decode_incoming,
     signals_as_flag,
@@ -117,6 +118,7 @@ class WorldProcess:
         self.run_id = world.run
         self.ledger = Ledger()
         self.rejected = 0
+        self._log_rejected = RejectionLog(log)
         self.alive: set[int] = set()
         self.recorders: set[int] = set()
         self.reported = {k: -1 for k in world.robot_ids}
@@ -312,7 +314,7 @@ class WorldProcess:
 
     def _reject(self, sender: int, kind: str, err: Exception) -> None:
         """Count and log a message refused, and publish it as a ``rejected`` event."""
-        log.warning("rejected a %s from %s: %s", kind, sender, err)
+        self._log_rejected("rejected a %s from %s: %s", kind, sender, err)
         self.rejected += 1
         self._event("rejected", role=WORLD, robot=WORLD_ID, peer=sender,
                     reason=f"{kind}: {err}")
