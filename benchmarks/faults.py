@@ -315,7 +315,8 @@ def fuzz(run: Run, clean: Path, messages: int, duration_s: float) -> Outcome:
                    f"{stall_s(run.seen(), ROBOTS, at, at + sending_s):.2f}",
                    lost_rows(run.out, ROBOTS), _yes(completed(codes)),
                    f"results {'unchanged' if same else 'CHANGED'}; {rejected} rejections "
-                   f"logged (the rest went to keys no one listened to)")
+                   "logged (a bad report is refused by the world, the recorder and the "
+                   "robot's neighbours; one on a key no one listens to is never delivered)")
 
 
 def veth_down(steps: int, deadline_s: float, down_s: float) -> Outcome:
