@@ -139,9 +139,17 @@ class Processes:
     def finish(self, proc: subprocess.Popen[str], timeout_s: float) -> tuple[int, str]:
         """Wait for ``proc``; return its exit code and its stderr."""
         proc.wait(timeout=timeout_s)
-        err = self._output[proc.pid][1]
-        err.seek(0)
-        return proc.returncode, err.read()
+        return proc.returncode, self._read(proc, 1)
+
+    def stdout(self, proc: subprocess.Popen[str], timeout_s: float) -> str:
+        """Wait for ``proc``; return what it wrote on stdout."""
+        proc.wait(timeout=timeout_s)
+        return self._read(proc, 0)
+
+    def _read(self, proc: subprocess.Popen[str], stream: int) -> str:
+        f = self._output[proc.pid][stream]
+        f.seek(0)
+        return f.read()
 
 
 def pid_of(run: str, marker: str) -> int:

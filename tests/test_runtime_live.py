@@ -127,7 +127,7 @@ def test_a_live_drop_makes_two_robots_single_until_it_ends(
 
     code, err = procs.finish(proc, timeout_s=60)
     assert code == 0, err
-    seen, _ = dashboard.communicate(timeout=30)
+    seen = procs.stdout(dashboard, timeout_s=30)
     assert dashboard.returncode == 0
     assert processes_of(run) == []
     assert not record.exists()
