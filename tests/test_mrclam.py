@@ -531,3 +531,33 @@ def test_the_full_dataset_6_replays_with_known_association(tmp_path: Path) -> No
     # error 0.35-0.63 m (mean 0.47)
     assert np.mean(list(ate.values())) < 1.5, ate
     assert np.mean([r["map_error_m"] for r in summary["robots"].values()]) < 0.7, summary
+
+
+def test_cslam_run_replays_the_excerpt_as_sim_does(tmp_path: Path) -> None:
+    """`cslam run --dataset`: world, agents and recorder as processes over Zenoh give
+    the rows of the one-process driver on the same (resolved) scenario."""
+    import subprocess
+
+    from tests.runtime_support import cslam, new_run_id, processes_of, rows
+    from world.scenario import load_scenario
+
+    run_id, out = new_run_id(), tmp_path / "run"
+    try:
+        done = subprocess.run(
+            cslam("run", f"--dataset={EXCERPT}", "--duration=12", "--method=posterior",
+                  "--association=known", f"--run={run_id}", f"--out={out}", "--quiet",
+                  "--no-dashboard"), capture_output=True, text=True, timeout=180)
+    finally:
+        assert processes_of(run_id) == []
+    assert done.returncode == 0, done.stderr
+    simulate(load_scenario(out / "scenario.toml"), tmp_path / "sim", run_id=run_id)
+
+    def table(folder: Path) -> list[dict[str, str]]:
+        found = sorted(rows(folder), key=lambda r: (int(r["timestep"]), int(r["robot"])))
+        return [{k: v for k, v in r.items() if k not in ("compute_ms", "wait_ms")}
+                for r in found]
+
+    got = table(out)
+    assert len(got) == 5 * 61 and {r["robot"] for r in got} == {"1", "2", "3", "4", "5"}
+    assert sum(int(r["msgs_recv"]) for r in got) > 100  # the agents talked
+    assert got == table(tmp_path / "sim")
