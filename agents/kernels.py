@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+from functools import cache
 from types import ModuleType
 
 import numpy as np
@@ -18,11 +19,13 @@ import numpy as np
 AVAILABLE = importlib.util.find_spec("numba") is not None
 
 
+@cache
 def slam() -> ModuleType:
     """``agents.filter_kernels``: ``predict``, ``update_known``, ``gate_unknown``."""
     return importlib.import_module("agents.filter_kernels")
 
 
+@cache
 def fusion() -> ModuleType:
     """``agents.fusion_kernels``: ``align_labels``, ``information``, ``fuse_add``,
     ``fuse_finish``, ``state_change``."""

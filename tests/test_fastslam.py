@@ -304,10 +304,12 @@ def test_compiled_kernels_give_the_numpy_reference_results(model: str) -> None:
         np.testing.assert_allclose(a.covs, b.covs, atol=1e-6)
 
 
-def test_compiled_unknown_gating_gives_the_numpy_reference_association() -> None:
+@pytest.mark.parametrize("gate_new", [None, 60.0])
+def test_compiled_unknown_gating_gives_the_numpy_reference_association(
+        gate_new: float | None) -> None:
     """The compiled gating of unknown association against the numpy one, at every
     timestep of a run (advanced with numpy): the same slots, new landmarks and
-    near-candidates."""
+    near-candidates (a wide ``gate_new`` puts many candidates between the gates)."""
     from agents import kernels
 
     if not kernels.AVAILABLE:
@@ -317,9 +319,11 @@ def test_compiled_unknown_gating_gives_the_numpy_reference_association() -> None
     world = World(sc, "t")
     compiled = FilterParams.from_config(replace(world.agent_config(1), particles=30))
     assert compiled.kernels and not compiled.known
+    if gate_new is not None:
+        compiled = replace(compiled, gate_new=gate_new)
     numpy_only = replace(compiled, kernels=False)
     ps, rng = ParticleSet.empty(30), np.random.default_rng(5)
-    associated = 0
+    associated = near = 0
     while (ws := world.step()) is not None:
         m = ws.sensor[1]
         ps.poses = predict(ps.poses, m.dts, m.controls, numpy_only, rng)
@@ -330,6 +334,9 @@ def test_compiled_unknown_gating_gives_the_numpy_reference_association() -> None
         np.testing.assert_array_equal(a.cols, b.cols)
         np.testing.assert_array_equal(a.near, b.near)
         associated += int((a.slot >= 0).sum())
+        near += int(a.near.sum())
         update_map(ps, b, m.obs, m.obs_ids, numpy_only, 1, m.t, weigh=True)
         resample_if_needed(ps, numpy_only, rng)
     assert associated > 100
+    if gate_new is not None:
+        assert near > associated  # candidates near an observation but not updated by it

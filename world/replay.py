@@ -49,8 +49,8 @@ from protocol.messages import WORLD_ID, AgentConfig, GroundTruth, SensorData, Wo
 from world.motion import wrap_angle
 from world.mrclam import ROBOT_SUBJECTS, MrclamData, RobotLog, check_folder, load_mrclam
 from world.radio import Cut, LinkDrops, link_strengths
-from world.scenario import Scenario, ScenarioError, dump_scenario, scenario_from_dict
-from world.simulation import World, WorldStep, agent_config
+from world.scenario import Scenario, ScenarioError, scenario_from_dict
+from world.simulation import World, WorldStep, agent_config, world_info
 
 TRUTH_MAX_AGE = 0.25  # s: truth farther from a sample (a gap of the motion capture) is invalid
 SNAP = 1e-6  # s: times this close are one (the recordings are stamped to the millisecond)
@@ -209,13 +209,8 @@ class ReplayWorld:
     def info(self) -> WorldInfo:
         """The run as resolved: true starts (timestep 0) and landmarks, in index order;
         ``steps`` is the number of timesteps the replay has."""
-        s = self.scenario
-        return WorldInfo(run=self.run, sender=WORLD_ID, scenario=s.name,
-                         scenario_toml=dump_scenario(s), method=s.consensus.method,
-                         iterations=s.consensus.iterations, seed=s.seed, steps=self.steps,
-                         robot_ids=self._ids.copy(), starts=self._truth[0].copy(),
-                         landmarks=self.data.landmarks.copy(),
-                         match_gate=s.evaluation.match_gate)
+        return world_info(self.scenario, self.run, self.steps, self._ids, self._truth[0],
+                          self.data.landmarks)
 
     def agent_config(self, robot: int) -> AgentConfig:
         """The configuration of robot ``robot``'s agent (``world.simulation.agent_config``).

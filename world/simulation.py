@@ -41,6 +41,16 @@ class WorldStep:
     cut: frozenset[Cut]
 
 
+def world_info(s: Scenario, run: str, steps: int, ids: np.ndarray, starts: np.ndarray,
+               landmarks: np.ndarray) -> WorldInfo:
+    """The description of a run a world publishes (simulated or replayed): the scenario
+    as resolved, the robots, their true starts (K, 3) and the true landmarks (L, 2)."""
+    return WorldInfo(run=run, sender=WORLD_ID, scenario=s.name, scenario_toml=dump_scenario(s),
+                     method=s.consensus.method, iterations=s.consensus.iterations,
+                     seed=s.seed, steps=steps, robot_ids=ids.copy(), starts=starts.copy(),
+                     landmarks=landmarks.copy(), match_gate=s.evaluation.match_gate)
+
+
 def agent_config(s: Scenario, run: str, robot: int) -> AgentConfig:
     """The configuration of robot ``robot``'s agent in scenario ``s``; angles in
     radians, the turn noise that of the motion model (steering angle or turn rate).
@@ -117,13 +127,8 @@ class World:
 
     def info(self) -> WorldInfo:
         """The run as resolved, with true starts and landmarks (for the recorder)."""
-        s = self.scenario
-        return WorldInfo(run=self.run, sender=WORLD_ID, scenario=s.name,
-                         scenario_toml=dump_scenario(s), method=s.consensus.method,
-                         iterations=s.consensus.iterations, seed=s.seed, steps=s.steps,
-                         robot_ids=self._ids.copy(), starts=self._starts.copy(),
-                         landmarks=self._landmarks.copy(),
-                         match_gate=s.evaluation.match_gate)
+        return world_info(self.scenario, self.run, self.scenario.steps, self._ids,
+                          self._starts, self._landmarks)
 
     def agent_config(self, robot: int) -> AgentConfig:
         """The configuration of robot ``robot``'s agent (see ``agent_config``).
