@@ -13,6 +13,14 @@ A user and password for Zenoh's authentication come from the environment
 Every ``--connect`` endpoint must answer within ``--connect-timeout`` seconds, else
 ``open_session`` raises ``SessionError`` with a one-line reason instead of waiting
 forever.
+
+Zenoh (1.10) closes a lost TCP link on one of its receive threads, with the socket's
+SO_LINGER of 10 s: on a link that is cut, not closed by its peer, that thread is stuck
+until the link is back or the 10 s are over. With Zenoh's default of two receive
+threads, a process that loses two links at once reads none of the others meanwhile,
+and a peer that links up again in that time may stay half-linked (no declarations,
+no data) for good. So ``open_session`` gives each process ``RX_THREADS`` of them,
+unless ``ZENOH_RUNTIME`` is set already.
 """
 
 from __future__ import annotations
@@ -30,6 +38,12 @@ DEFAULT_CONNECT_TIMEOUT_S = 5.0
 # User/password authentication (``transport/auth/usrpwd``), kept off the command line.
 USER_ENV, PASSWORD_ENV = "CSLAM_ZENOH_USER", "CSLAM_ZENOH_PASSWORD"
 _RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+# Zenoh's receive threads: one for each link a process may lose at once (up to 15, each
+# tying one up for up to 10 s) and one to go on reading the others. Zenoh reads the
+# variable when it starts in the process (its first session).
+RX_THREADS = 16
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
+ZENOH_RUNTIME = f"(rx: (worker_threads: {RX_THREADS}))"
 
 
 class SessionError(Exception):
@@ -124,6 +138,7 @@ def connect_in_background(config: zenoh.Config, period_s: float = 0.1) -> None:
 
 def open_session(config: zenoh.Config) -> zenoh.Session:
     """Open a session; raise ``SessionError`` if an endpoint cannot be reached or used."""
+    os.environ.setdefault(ZENOH_RUNTIME_ENV, ZENOH_RUNTIME)
     try:
         return zenoh.open(config)
     except zenoh.ZError as err:

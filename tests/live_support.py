@@ -37,6 +37,18 @@ def write_pair(path: Path, steps: int) -> Path:
     return path
 
 
+def write_row(path: Path, robots: int, steps: int) -> Path:
+    """Robots side by side, 6 m apart, on the same route shifted: linked to and
+    detecting each other throughout (all-round detection), like PAIR for any number."""
+    route = [(1 + k, (10.0, 10.0 + 6 * k, 0.0),
+              [(50.0, 10.0 + 6 * k), (50.0, 30.0 + 6 * k), (10.0, 30.0 + 6 * k)])
+             for k in range(robots)]
+    write_scenario(path, route, steps=steps)
+    with path.open("a") as f:
+        f.write("\n[detect]\nfov_deg = 360.0\n")
+    return path
+
+
 def run_in_terminal(*args: str, columns: int = 120, lines: int = 50,
                     timeout_s: float = 60.0) -> tuple[int, str]:
     """Run ``cslam <args>`` with a pseudo-terminal of that size as its stdin, stdout
