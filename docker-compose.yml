@@ -23,6 +23,8 @@ services:
     image: eclipse/zenoh:1.10.2
     command: ["-c", "/etc/zenoh/router-auth.json5"]
     ports: ["7447:7447"]
+    environment:  # a receive thread per link lost at once (each closes with a 10 s linger)
+      ZENOH_RUNTIME: "(rx: (worker_threads: 16))"
     volumes:
       - ./deploy/zenoh/router-auth.json5:/etc/zenoh/router-auth.json5:ro
       - ./deploy/zenoh/credentials.txt:/etc/zenoh/credentials.txt:ro

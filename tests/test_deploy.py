@@ -16,7 +16,7 @@ import zenoh
 
 from cslam.cli import build_parser
 from cslam.launcher import plan
-from protocol.session import PASSWORD_ENV, USER_ENV
+from protocol.session import PASSWORD_ENV, USER_ENV, ZENOH_RUNTIME, ZENOH_RUNTIME_ENV
 
 ROOT = Path(__file__).parents[1]
 ROUTER = "zenoh-router"
@@ -65,6 +65,11 @@ def test_the_services_are_a_router_a_world_four_agents_a_recorder_and_a_dashboar
     assert sorted(commands.values()) == ["agent"] * 4 + ["dashboard", "record", "world"]
     for name, service in _cslam_services(compose).items():
         assert service["build"] == "." and ROUTER in service["depends_on"], name
+
+
+def test_the_router_has_the_receive_threads_of_every_cslam_process(
+        compose: dict[str, Any]) -> None:
+    assert compose["services"][ROUTER]["environment"][ZENOH_RUNTIME_ENV] == ZENOH_RUNTIME
 
 
 def test_every_command_is_a_valid_cslam_invocation_and_they_agree(
