@@ -61,7 +61,7 @@ def test_a_robot_cut_off_from_the_others_goes_on_alone_and_merges_again_after(
         for name, proc in started.items():
             code, err = procs.finish(proc, timeout_s=120)
             assert code == 0, f"{name}: {err}"
-    assert lag <= 10, f"robot 1 stalled during the cut: {lag} timesteps behind at its end"
+    assert lag <= 10, f"robot 1 stalled: {lag} timesteps behind when the links came back"
     table = rows(out)
     mine = {k: [r for r in table if r["robot"] == str(k)] for k in robots}
     for k, own in mine.items():
@@ -76,6 +76,7 @@ def test_a_robot_cut_off_from_the_others_goes_on_alone_and_merges_again_after(
     for k in robots:
         back = [t for t in range(restored, last[k] + 1) if modes[k][t] == "multi"]
         assert back, f"robot {k} never merged again after the links came back"
+        assert back[0] - restored <= 40, f"robot {k} merged {back[0] - restored} steps late"
     heard = [int(r["msgs_recv"]) for r in mine[1][restored:] if r["mode"] == "multi"]
     assert heard and min(heard) > 0, "robot 1 merged without messages"
 
