@@ -29,9 +29,10 @@ from agents.se2 import (
 TRANSFORM_SLACK = 4.0
 # Uncertainty of a transform taken from the frame table (its origin is not tracked).
 TABLE_COV = np.diag([1.0, 1.0, np.deg2rad(3.0) ** 2])
-# A frame is adopted once the detections gathered give its heading to this accuracy,
-# or after this many timesteps of detections: one detection fixes the relative heading
-# only to a few degrees, which would rotate a whole merged map.
+# A frame is adopted once the detections gathered give its heading to this accuracy (or
+# as well as the robots' own heading uncertainty allows), or after this many timesteps
+# of detections: one detection fixes the relative heading only to a few degrees, which
+# would rotate a whole merged map.
 ADOPT_SIGMA_HEADING = np.deg2rad(1.0)
 ADOPT_MAX_DETECTIONS = 25
 # Detections without heading: how many are kept, and how far apart (m, along their
@@ -67,34 +68,49 @@ def transform_from_detections(my_pose: np.ndarray, their_pose: np.ndarray,
 
 class TransformEvidence:
     """Estimates of one transform from successive detections, fused in information
-    form around the first (independent detection noise; headings wrapped)."""
+    form around the first (headings wrapped). Only the detection noise is independent
+    from one detection to the next: the robots' pose errors in their own frames persist
+    over many timesteps, so their share of the covariance does not shrink as
+    detections accumulate."""
 
-    def __init__(self, T: np.ndarray, P: np.ndarray) -> None:
+    def __init__(self, T: np.ndarray, P_pose: np.ndarray, P_det: np.ndarray) -> None:
         self._ref = T.copy()
         self._Y = np.zeros((3, 3))
         self._y = np.zeros(3)
+        self._Y_det = np.zeros((3, 3))
+        self._P_pose = np.zeros((3, 3))
         self.count = 0
-        self.add(T, P)
+        self.add(T, P_pose, P_det)
 
-    def add(self, T: np.ndarray, P: np.ndarray) -> None:
+    def add(self, T: np.ndarray, P_pose: np.ndarray, P_det: np.ndarray) -> None:
         d = T - self._ref
         d[2] = wrap_angle(d[2])
-        Yi = np.linalg.inv(P)
+        Yi = np.linalg.inv(P_pose + P_det)
         self._Y += Yi
         self._y += Yi @ d
+        self._Y_det += np.linalg.inv(P_det)
+        self._P_pose += P_pose
         self.count += 1
 
     def estimate(self) -> tuple[np.ndarray, np.ndarray]:
-        """The fused transform, shape (3,), and its covariance, shape (3, 3)."""
-        P = np.linalg.inv(self._Y)
-        T = self._ref + P @ self._y
+        """The fused transform, shape (3,), and its covariance, shape (3, 3): the
+        detection noise averaged down, plus the pose uncertainty of a single detection
+        (the mean over detections)."""
+        T = self._ref + np.linalg.solve(self._Y, self._y)
         T[2] = wrap_angle(T[2])
-        return T, P
+        P = np.linalg.inv(self._Y_det) + self._P_pose / self.count
+        return T, 0.5 * (P + P.T)
 
     def ready(self) -> bool:
-        """Whether the estimate is good enough to adopt the frame."""
+        """Whether the estimate is good enough to adopt the frame: the heading known to
+        ``ADOPT_SIGMA_HEADING``, or the detection noise averaged down below the robots'
+        own heading uncertainty (more detections would hardly help), or enough
+        detections."""
+        heading_det = np.linalg.inv(self._Y_det)[2, 2]
+        heading_pose = self._P_pose[2, 2] / self.count
         return bool(self.count >= ADOPT_MAX_DETECTIONS
-                    or self.estimate()[1][2, 2] <= ADOPT_SIGMA_HEADING**2)
+                    or heading_det + heading_pose <= ADOPT_SIGMA_HEADING**2
+                    or heading_det <= heading_pose)
 
 
 class FrameTable:
@@ -156,11 +172,13 @@ class FrameTable:
 def detection_transform(my_pose: np.ndarray, my_cov: np.ndarray, their_pose: np.ndarray,
                         their_cov: np.ndarray, mine: np.ndarray | None,
                         theirs: np.ndarray | None, det_cov: np.ndarray
-                        ) -> tuple[np.ndarray, np.ndarray] | None:
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """The transform of ``transform_from_detections`` and its covariance, propagated
-    (by a numerical Jacobian) from both robots' pose uncertainty and the detection noise.
+    (by a numerical Jacobian) from both robots' pose uncertainty and from the detection
+    noise, the two parts apart.
 
-    my_cov, their_cov, det_cov : shape (3, 3)  ->  (T shape (3,), P shape (3, 3)) or None
+    my_cov, their_cov, det_cov : shape (3, 3)
+    ->  (T shape (3,), P_pose shape (3, 3), P_det shape (3, 3)) or None
     """
     T = transform_from_detections(my_pose, their_pose, mine, theirs)
     if T is None:
@@ -186,8 +204,9 @@ def detection_transform(my_pose: np.ndarray, my_cov: np.ndarray, their_pose: np.
         e = np.zeros(x0.size)
         e[i] = h
         J[:, i] = (f(x0 + e) - f(x0 - e)) / (2 * h)
-    P = J @ C @ J.T
-    return T, 0.5 * (P + P.T)
+    P_pose = J[:, :6] @ C[:6, :6] @ J[:, :6].T
+    P_det = J[:, 6:] @ C[6:, 6:] @ J[:, 6:].T
+    return T, 0.5 * (P_pose + P_pose.T), 0.5 * (P_det + P_det.T)
 
 
 def fuse_transform(T0: np.ndarray, P0: np.ndarray,

@@ -172,8 +172,9 @@ def test_detection_transform_covariance_matches_monte_carlo() -> None:
     sigma = (0.5, np.deg2rad(2), np.deg2rad(5))
     det_cov = np.diag(sigma) ** 2
     pose_cov = np.diag([0.04, 0.04, 1e-4])
-    _, P = detection_transform(est_a, pose_cov, est_b, pose_cov,
-                               _detect(true_a, true_b, None), None, det_cov)
+    _, P_pose, P_det = detection_transform(est_a, pose_cov, est_b, pose_cov,
+                                           _detect(true_a, true_b, None), None, det_cov)
+    P = P_pose + P_det
     samples = []
     for _ in range(4000):
         a = est_a + rng.multivariate_normal(np.zeros(3), pose_cov)
@@ -207,14 +208,31 @@ def test_fuse_transform_follows_shared_landmarks_against_a_loose_prior() -> None
 
 def test_transform_evidence_accumulates_until_ready() -> None:
     P = np.diag([1.0, 1.0, (3 * ADOPT_SIGMA_HEADING) ** 2])
-    ev = TransformEvidence(np.array([1.0, 2.0, 3.1]), P)
+    exact = 1e-12 * np.eye(3)  # the detection noise alone
+    ev = TransformEvidence(np.array([1.0, 2.0, 3.1]), exact, P)
     assert not ev.ready()
     for k in range(9):
-        ev.add(np.array([1.0, 2.0, -3.1 if k % 2 else 3.1]), P)
+        ev.add(np.array([1.0, 2.0, -3.1 if k % 2 else 3.1]), exact, P)
     T, P9 = ev.estimate()
-    np.testing.assert_allclose(P9, P / 10)
+    np.testing.assert_allclose(P9, P / 10, atol=1e-9)
     assert abs(wrap_angle(T[2] - np.pi)) < 0.1  # the mean across the +-pi seam
     assert ev.ready()
+
+
+def test_transform_evidence_keeps_the_robots_pose_uncertainty() -> None:
+    # The robots' pose errors persist from one detection to the next: detections
+    # average the detection noise away, not the pose part of the covariance; the
+    # frame is ready once the detection noise is below the pose part.
+    P_pose = np.diag([0.5, 0.5, np.deg2rad(2) ** 2])
+    P_det = np.diag([0.2, 0.2, np.deg2rad(5) ** 2])
+    ev = TransformEvidence(np.zeros(3), P_pose, P_det)
+    for count in range(2, 8):
+        assert not ev.ready()
+        ev.add(np.zeros(3), P_pose, P_det)
+        assert ev.count == count
+    assert ev.ready()  # 7 detections: (5 deg)^2 / 7 < (2 deg)^2 < (5 deg)^2 / 6
+    _, P = ev.estimate()
+    np.testing.assert_allclose(P, P_pose + P_det / 7)
 
 
 def test_point_evidence_recovers_a_transform_from_headingless_detections() -> None:
