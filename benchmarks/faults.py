@@ -11,7 +11,8 @@ timestamps every report as it arrives. The faults, each in a run of its own:
   agent SIGSTOP 5 s   robot 2's agent frozen for 5 s, then continued
   world kill          the world killed (kill -9): the others must stop by themselves
   recorder restart    the recorder killed, started again 2 s later with --resume
-  veth link down 10 s two robots in network namespaces, their link down for 10 s
+  veth link down 10 s four robots in network namespaces, robot 1's links to the
+                      other agents down for 10 s
   10,000 fuzzed msgs  spoiled messages (tests/fuzz.py) on the robots' sensor,
                       consensus and report keys while the run goes on
 
@@ -58,7 +59,7 @@ from protocol.session import build_config, connect_in_background  # noqa: E402
 from tests import netns  # noqa: E402
 from tests.factories import consensus_msg, random_particles, report_msg, sensor_data  # noqa: E402
 from tests.fuzz import CATEGORIES, corrupt  # noqa: E402
-from tests.live_support import write_pair  # noqa: E402
+from tests.live_support import write_row  # noqa: E402
 from tests.runtime_support import (  # noqa: E402
     Processes,
     new_run_id,
@@ -320,47 +321,51 @@ def fuzz(run: Run, clean: Path, messages: int, duration_s: float) -> Outcome:
 
 
 def veth_down(steps: int, deadline_s: float, down_s: float) -> Outcome:
-    """Two robots side by side (tests/live_support.PAIR), linked and detecting each
-    other throughout, each in a namespace of its own, in real time (10 timesteps a
-    second: in lock-step, alone, they would finish the run inside the cut); their link
-    down for ``down_s`` from timestep 60."""
+    """Four robots side by side (tests/live_support.write_row), linked to and detecting
+    each other throughout, each in a namespace of its own, in real time (10 timesteps a
+    second: in lock-step, alone, they would finish the run inside the cut); robot 1's
+    links to the other three agents down for ``down_s`` from timestep 60 (its link to
+    the world stays up)."""
     name = f"veth link down {down_s:g} s"
     reason = netns.unavailable()
     if reason is not None:
         return Outcome(name, "-", "-", "-", f"skipped: {reason}")
-    pair = [1, 2]
+    robots = [1, 2, 3, 4]
     with tempfile.TemporaryDirectory(prefix="cslam-faults-") as tmp, \
-            Processes() as procs, netns.mesh(pair) as net:
+            Processes() as procs, netns.mesh(robots) as net:
         tmp_path = Path(tmp)
         config = tmp_path / "zenoh.json5"
         config.write_text(netns.ZENOH_CONFIG)
         run, out, seen = new_run_id(), tmp_path / "out", tmp_path / "seen.txt"
-        scenario = write_pair(tmp_path / "pair.toml", steps=steps)
+        scenario = write_row(tmp_path / "row.toml", len(robots), steps=steps)
         started, world = netns.start_in_namespaces(procs, net, run, scenario, out, config,
-                                                   pair, "--realtime", "--rate=2",
+                                                   robots, "--realtime", "--rate=2",
                                                    deadline_s=deadline_s)
-        listen = [f"tcp/{net.address('w', f'a{k}')}:{_port()}" for k in pair]
+        listen = [f"tcp/{net.address('w', f'a{k}')}:{_port()}" for k in robots]
         observer = start_observer(world, listen, run, seen, net.exec_prefix("w"))
         try:
-            wait_until(lambda: all(60 in arrivals(seen).get(k, {}) for k in pair), 120,
+            wait_until(lambda: all(60 in arrivals(seen).get(k, {}) for k in robots), 120,
                        "timestep 60")
             at = time.monotonic()
-            net.set_link("a1", "a2", up=False)
+            for k in robots[1:]:
+                net.set_link("a1", f"a{k}", up=False)
             time.sleep(down_s)
-            net.set_link("a1", "a2", up=True)
+            for k in robots[1:]:
+                net.set_link("a1", f"a{k}", up=True)
             codes = {name: procs.finish(p, 180)[0] for name, p in started.items()}
         finally:
             if observer.poll() is None:
                 observer.send_signal(signal.SIGTERM)
             observer.wait(10)
         modes = "".join("m" if r["mode"] == "multi" else "s"
-                        for r in rows(out) if r["robot"] == "2")
+                        for r in rows(out) if r["robot"] == "1")
         cut_from = modes.find("s", 60)
         back = modes.find("m", cut_from)
-        note = (f"2 robots: single for {back - cut_from} timesteps, then consensus again"
-                if cut_from >= 0 and back > cut_from else f"modes of robot 2: {modes}")
-        return Outcome(name, f"{stall_s(arrivals(seen), pair, at, at + down_s + 2):.2f}",
-                       lost_rows(out, pair), _yes(set(codes.values()) == {0}), note)
+        note = (f"4 robots, robot 1 cut off from the other agents: single for "
+                f"{back - cut_from} timesteps, then consensus again"
+                if cut_from >= 0 and back > cut_from else f"modes of robot 1: {modes}")
+        return Outcome(name, f"{stall_s(arrivals(seen), robots, at, at + down_s + 2):.2f}",
+                       lost_rows(out, robots), _yes(set(codes.values()) == {0}), note)
 
 
 def _port() -> int:
