@@ -60,7 +60,7 @@ from protocol import (
     decode,
     encode,
 )
-from protocol.messages import frame_id
+from protocol.messages import frame_id, unchecked
 
 # Unknown association: a landmark is handed to neighbours once seen this often, so that
 # tentative (possibly spurious) landmarks stay local until confirmed.
@@ -354,7 +354,8 @@ class Agent:
         ps, w = self.ps, self.ps.width
         frm, to, Ts = self.frames.arrays()
         sense = step.sense
-        msg = ConsensusMsg(
+        msg = unchecked(
+            ConsensusMsg,
             run=self.config.run, sender=self.robot, t=sense.t, iteration=step.iteration,
             frame=self.frame, degree=len(step.neighbours),
             change=step.last_change,

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
-from typing import Any, ClassVar
+from dataclasses import dataclass, fields
+from functools import cache
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
@@ -51,6 +52,29 @@ def frame_origin(frame: int) -> tuple[int, int]:
     """(robot, first timestep) of a frame id: its origin is that robot's true pose at
     its start (first timestep 0) or at the timestep before the first."""
     return frame % FRAME_STRIDE, frame // FRAME_STRIDE
+
+
+M = TypeVar("M")
+
+
+@cache
+def _field_names(cls: type) -> frozenset[str]:
+    return frozenset(f.name for f in fields(cls))
+
+
+def unchecked(cls: type[M], **values: Any) -> M:
+    """A message of ``cls`` built without validation, for one a process makes of its
+    own state to send: validation guards what comes in (``decode`` checks every
+    message), so checking again what goes out would only double its cost. Every field
+    must be given, scalars as plain Python values."""
+    if values.keys() != _field_names(cls):
+        missing = sorted(_field_names(cls) - values.keys())
+        extra = sorted(values.keys() - _field_names(cls))
+        raise TypeError(f"{cls.__name__}: fields missing {missing}, unknown {extra}")
+    msg = object.__new__(cls)
+    for name, value in values.items():
+        object.__setattr__(msg, name, value)
+    return msg
 
 
 def _sym_pd(name: str, sxx: np.ndarray, sxy: np.ndarray, syy: np.ndarray) -> None:

@@ -2,8 +2,10 @@
 
 Every message is a frozen, slotted dataclass whose fields carry a spec in their metadata.
 Validation runs when a message is built (locally or by the decoder), so a message that
-exists is a valid message. Array shapes are written with symbolic dimensions ("N", "M")
-that must agree across the fields of one message.
+exists is a valid message; the one exception, ``messages.unchecked``, builds a message a
+process makes of its own state to send, which every receiver's decoder validates.
+Array shapes are written with symbolic dimensions ("N", "M") that must agree across the
+fields of one message.
 """
 
 from __future__ import annotations

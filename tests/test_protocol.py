@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import msgpack
 import numpy as np
@@ -11,12 +12,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol import ConsensusMsg, ProtocolError, SensorData, decode, encode
+from protocol.messages import unchecked
 from protocol.schema import SCHEMA_VERSION
 from tests.factories import agent_config, consensus_msg, random_particles, sensor_data
 
 
 def _body(payload: bytes) -> dict:
     return msgpack.unpackb(payload, raw=False)
+
+
+_FIELDS = [f.name for f in dataclasses.fields(ConsensusMsg)]
 
 
 def _pack(body: dict) -> bytes:
@@ -145,6 +150,21 @@ def test_covariance_must_be_positive_definite() -> None:
     ps.covs[0, 1] = [[1.0, 0.5], [0.0, 1.0]]
     with pytest.raises(ProtocolError, match="symmetric"):
         consensus_msg(ps)
+
+
+def test_an_unchecked_message_is_validated_where_it_is_decoded() -> None:
+    ps = random_particles(2, 2)
+    good = consensus_msg(ps)
+    values = {name: getattr(good, name) for name in _FIELDS}
+    same = unchecked(ConsensusMsg, **values)
+    assert encode(same) == encode(good)
+    ps.covs[0, 1] = [[1.0, 2.0], [2.0, 1.0]]  # not positive definite
+    bad = unchecked(ConsensusMsg, **{**values, "covs": ps.covs})  # no check here
+    with pytest.raises(ProtocolError, match="positive definite"):
+        decode(encode(bad))
+    del values["change"]
+    with pytest.raises(TypeError, match="missing \\['change'\\]"):
+        unchecked(ConsensusMsg, **values)
 
 
 def test_semantic_checks_on_sensor_data() -> None:
