@@ -586,9 +586,10 @@ class Agent:
             fuse_landmarks(ps, views, self_w, self.params.kernels)
             ps.log_w, ps.poses = log_w, poses
         if self.params.known:
-            add_missing_landmarks(ps, views)
+            add_missing_landmarks(ps, views, compiled=self.params.kernels)
         else:
-            add_missing_landmarks(ps, views, SHARE_MIN_COUNT, self.config.map_gate)
+            add_missing_landmarks(ps, views, SHARE_MIN_COUNT, self.config.map_gate,
+                                  self.params.kernels)
 
     def _view(self, step: Step, m: ConsensusMsg, weight: float) -> NeighbourView:
         labels = m.labels

@@ -165,7 +165,7 @@ def fuse_landmarks(ps: ParticleSet, views: list[NeighbourView], self_weight: flo
 
 
 def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView], min_count: int = 0,
-                          gate: float | None = None) -> int:
+                          gate: float | None = None, compiled: bool = False) -> int:
     """Copy into each of our particles the landmarks its paired neighbour particles hold
     and it lacks (the union of the data association tables (20)); a label offered by
     several neighbours is taken from the first. Returns the count added.
@@ -174,20 +174,19 @@ def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView], min_count
     ``gate`` (chi-square): a landmark within this Mahalanobis distance of one the
     particle already holds under another label is the same one seen differently (the
     particle's own association disagreed with the best particle's), so it is not added.
+    ``compiled``: the search through ``agents.fusion_kernels.missing`` (same result).
     """
     rows, labels, sources = [], [], []
     for k, v in enumerate(views):
-        theirs = v.labels[v.pair]  # (N, C')
-        present = np.zeros(theirs.shape, dtype=bool)
-        r, c = np.nonzero(v.align >= 0)
-        present[r, v.align[r, c]] = True
-        wanted = (theirs >= 0) & ~present & (v.counts[v.pair] >= min_count)
-        r, c = np.nonzero(wanted)
-        if gate is not None and r.size:
-            near = _near_existing(ps, r, v.means[v.pair[r], c], v.covs[v.pair[r], c], gate)
-            r, c = r[~near], c[~near]
+        if compiled:
+            found = kernels.fusion().missing(
+                ps.labels, ps.means, ps.covs, ps.width, v.labels, v.counts, v.means, v.covs,
+                v.pair, v.align, min_count, -1.0 if gate is None else gate)
+            r, c = found[:, 0], found[:, 1]
+        else:
+            r, c = _missing(ps, v, min_count, gate)
         rows.append(r)
-        labels.append(theirs[r, c])
+        labels.append(v.labels[v.pair[r], c])
         sources.append(np.column_stack([np.full(r.size, k), v.pair[r], c]))
     row, label = np.concatenate(rows), np.concatenate(labels)
     if row.size == 0:
@@ -206,6 +205,21 @@ def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView], min_count
         means[sel], covs[sel], counts[sel] = v.means[j, c], v.covs[j, c], v.counts[j, c]
     ps.insert(row[keep], means, covs, label[keep], counts)
     return int(keep.size)
+
+
+def _missing(ps: ParticleSet, v: NeighbourView, min_count: int,
+             gate: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """(our particle, slot of its paired neighbour particle) of each landmark to add from
+    one neighbour, in row-major order (the numpy reference of the kernel)."""
+    theirs = v.labels[v.pair]  # (N, C')
+    present = np.zeros(theirs.shape, dtype=bool)
+    r, c = np.nonzero(v.align >= 0)
+    present[r, v.align[r, c]] = True
+    r, c = np.nonzero((theirs >= 0) & ~present & (v.counts[v.pair] >= min_count))
+    if gate is not None and r.size:
+        near = _near_existing(ps, r, v.means[v.pair[r], c], v.covs[v.pair[r], c], gate)
+        r, c = r[~near], c[~near]
+    return r, c
 
 
 def _near_existing(ps: ParticleSet, rows: np.ndarray, means: np.ndarray, covs: np.ndarray,

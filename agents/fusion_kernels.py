@@ -133,3 +133,52 @@ def align_labels(labels: np.ndarray, other: np.ndarray) -> np.ndarray:
             if k < keys.shape[0] and keys[k] == lab:
                 out[i, s] = order[k]
     return out
+
+
+@njit(cache=True)
+def missing(labels: np.ndarray, means: np.ndarray, covs: np.ndarray, width: int,
+            their_labels: np.ndarray, their_counts: np.ndarray, their_means: np.ndarray,
+            their_covs: np.ndarray, pair: np.ndarray, align: np.ndarray, min_count: int,
+            gate: float) -> np.ndarray:
+    """``agents.consensus.add_missing_landmarks`` for one neighbour: the (particle, slot
+    of its paired neighbour particle) of each landmark that particle holds, confirmed at
+    least ``min_count`` times, that ours lacks and that lies, if ``gate`` >= 0, beyond
+    that Mahalanobis distance of every landmark ours holds; in row-major order.
+
+    labels : (N, C);  means : (N, C, 2);  covs : (N, C, 2, 2);  their_* : (N', C', ...);
+    pair : (N,);  align : (N, C)  ->  (K, 2)
+    """
+    n, their_width = pair.shape[0], their_labels.shape[1]
+    out = np.empty((n * their_width, 2), dtype=np.int64)
+    present = np.zeros(their_width, dtype=np.bool_)
+    k = 0
+    for i in range(n):
+        present[:] = False
+        for s in range(align.shape[1]):
+            if align[i, s] >= 0:
+                present[align[i, s]] = True
+        j = pair[i]
+        for c in range(their_width):
+            if their_labels[j, c] < 0 or present[c] or their_counts[j, c] < min_count:
+                continue
+            near = False
+            if gate >= 0.0:
+                for s in range(width):
+                    if labels[i, s] < 0:
+                        continue
+                    # As agents.linalg.inv2 and mahalanobis2 compute it.
+                    a = covs[i, s, 0, 0] + their_covs[j, c, 0, 0]
+                    b = covs[i, s, 0, 1] + their_covs[j, c, 0, 1]
+                    cc = covs[i, s, 1, 0] + their_covs[j, c, 1, 0]
+                    d = covs[i, s, 1, 1] + their_covs[j, c, 1, 1]
+                    det = a * d - b * cc
+                    i00, i01, i10, i11 = d / det, -b / det, -cc / det, a / det
+                    nx = means[i, s, 0] - their_means[j, c, 0]
+                    ny = means[i, s, 1] - their_means[j, c, 1]
+                    if nx * (i00 * nx + i01 * ny) + ny * (i10 * nx + i11 * ny) < gate:
+                        near = True
+                        break
+            if not near:
+                out[k, 0], out[k, 1] = i, c
+                k += 1
+    return out[:k]

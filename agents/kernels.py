@@ -28,7 +28,7 @@ def slam() -> ModuleType:
 @cache
 def fusion() -> ModuleType:
     """``agents.fusion_kernels``: ``align_labels``, ``information``, ``fuse_add``,
-    ``fuse_finish``, ``state_change``."""
+    ``fuse_finish``, ``state_change``, ``missing``."""
     return importlib.import_module("agents.fusion_kernels")
 
 
@@ -63,3 +63,6 @@ def warm_up() -> None:
     k.fuse_finish(own, means, covs, labels)
     k.state_change(log_w, poses, labels, means, log_w.copy(), poses.copy(), labels.copy(),
                    means.copy(), c)
+    counts = readonly(np.ones((n, c), dtype=np.int16))
+    k.missing(labels, means, covs, c, readonly(labels), counts, readonly(means),
+              readonly(covs), np.arange(n, dtype=np.intp), align, 0, 9.0)

@@ -252,3 +252,35 @@ def test_compiled_fusion_and_state_change_give_the_numpy_reference_results(
     moved.labels[0, 0] = 99
     assert state_change(reference, moved, compiled=True) == np.inf == state_change(
         reference, moved)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 3), st.sampled_from([0, 2]),
+       st.sampled_from([None, 2.0, 9.21]))
+def test_compiled_missing_landmark_search_gives_the_numpy_reference_result(
+        seed: int, neighbours: int, min_count: int, gate: float | None) -> None:
+    pytest.importorskip("numba")
+    rng = np.random.default_rng(seed)
+
+    def holey(s: int) -> ParticleSet:
+        ps = random_particles(6, 8, seed=s)
+        ps.labels = np.where(rng.random(ps.labels.shape) < 0.3, -1,
+                             rng.permutation(16)[:8][None, :].repeat(6, 0))
+        ps.means = rng.uniform(-6, 6, ps.means.shape)  # close enough for the gate to bite
+        ps.counts = rng.integers(0, 4, ps.counts.shape).astype(np.int16)
+        return ps
+
+    mine = holey(seed)
+    views = [view_of(mine, holey(seed + 1 + k), 0.2, robot=k + 2) for k in range(neighbours)]
+    reference, compiled = mine.copy(), mine.copy()
+    added = add_missing_landmarks(reference, views, min_count, gate)
+    assert add_missing_landmarks(compiled, views, min_count, gate, compiled=True) == added
+    for name in ("labels", "means", "covs", "counts"):
+        np.testing.assert_array_equal(getattr(compiled, name), getattr(reference, name))
+    # What the reference added is what was asked for: offered, confirmed, not held.
+    offered = {(i, int(lab)) for v in views for i in range(mine.n)
+               for lab, n in zip(v.labels[v.pair[i]], v.counts[v.pair[i]], strict=True)
+               if lab >= 0 and n >= min_count and lab not in mine.labels[i]}
+    new = {(i, int(lab)) for i in range(mine.n) for lab in reference.labels[i]
+           if lab >= 0 and lab not in mine.labels[i]}
+    assert new <= offered and (gate is not None or new == offered)
