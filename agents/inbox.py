@@ -61,7 +61,8 @@ class Inbox:
         self._on_drop = on_drop
         self._nbrs: dict[int, frozenset[int]] = {}  # timestep -> neighbours in its data
         self._held: list[Envelope] = []
-        self._seen: set[tuple[int, str, int, int, int]] = set()
+        # (sender, kind, t, iteration) -> the payloads offered with that header
+        self._seen: dict[tuple[int, str, int, int], list[bytes]] = {}
         self._open_from = -1  # timesteps before this one are closed
 
     def on_sense(self, t: int, neighbours: Iterable[int]) -> None:
@@ -84,11 +85,11 @@ class Inbox:
     def offer(self, env: Envelope) -> None:
         """A message arrived; a second copy of one already offered is dropped (the same
         bytes: a forged message with a genuine one's header does not shadow it)."""
-        key = (env.sender, env.kind, env.t, env.iteration, hash(env.payload))
-        if key in self._seen:
+        same_header = self._seen.setdefault((env.sender, env.kind, env.t, env.iteration), [])
+        if env.payload in same_header:  # compares bytes only where the headers agree
             self._drop(env, "duplicate")
             return
-        self._seen.add(key)
+        same_header.append(env.payload)
         self._held.append(env)
 
     def pop_ready(self, agent: Agent) -> Envelope | None:
@@ -128,7 +129,7 @@ class Inbox:
         self._open_from = t
         for old in [s for s in self._nbrs if s < t]:
             del self._nbrs[old]
-        self._seen = {key for key in self._seen if key[2] >= t}
+        self._seen = {key: seen for key, seen in self._seen.items() if key[2] >= t}
 
     def _drop(self, env: Envelope, reason: str) -> None:
         if self._on_drop is not None:

@@ -155,6 +155,18 @@ def test_inbox_delivers_only_a_neighbours_messages_of_that_timestep() -> None:
     assert dropped == ["duplicate", "robot 3 is not a neighbour at timestep 5"]
 
 
+def test_a_message_with_another_ones_header_does_not_shadow_it() -> None:
+    dropped: list[str] = []
+    inbox = Inbox(on_drop=lambda env, reason: dropped.append(reason))
+    inbox.on_sense(5, [2])
+    forged = Envelope(2, "consensus", 5, 1, b"forged")
+    inbox.offer(forged)
+    inbox.offer(_env(2, 5, 1))
+    inbox.offer(Envelope(2, "consensus", 5, 1, b"forged"))  # equal bytes, a copy
+    assert _ready(inbox, _agent(5, 1)) == [b"forged", b"2/5/1/consensus"]
+    assert dropped == ["duplicate"]
+
+
 def test_inbox_holds_what_the_agent_does_not_need_yet() -> None:
     inbox = Inbox()
     inbox.on_sense(5, [2])
