@@ -16,6 +16,8 @@ from types import ModuleType
 
 import numpy as np
 
+from protocol.messages import landmarks_problem
+
 AVAILABLE = importlib.util.find_spec("numba") is not None
 
 
@@ -63,6 +65,7 @@ def warm_up() -> None:
     k.fuse_finish(own, means, covs, labels)
     k.state_change(log_w, poses, labels, means, log_w.copy(), poses.copy(), labels.copy(),
                    means.copy(), c)
+    landmarks_problem(readonly(means), readonly(covs), readonly(labels))  # decoding
     counts = readonly(np.ones((n, c), dtype=np.int16))
     k.missing(labels, means, covs, c, readonly(labels), counts, readonly(means),
               readonly(covs), np.arange(n, dtype=np.intp), align, 0, 9.0)

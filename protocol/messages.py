@@ -8,10 +8,13 @@ blocks; reported maps carry the three unique entries ``sxx, sxy, syy``.
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 import json
 import math
 from dataclasses import dataclass, fields
 from functools import cache
+from types import ModuleType
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -75,6 +78,49 @@ def unchecked(cls: type[M], **values: Any) -> M:
     for name, value in values.items():
         object.__setattr__(msg, name, value)
     return msg
+
+
+# What landmarks_problem finds, by the codes of protocol.check_kernels.
+_PROBLEMS = (None, "field 'means': contains NaN or infinity",
+             "field 'covs': contains NaN or infinity",
+             "field 'covs': a covariance is not symmetric",
+             "field 'covs': a covariance is not positive definite",
+             "field 'labels': labels are -1 or non-negative")
+COMPILED_CHECK = importlib.util.find_spec("numba") is not None
+
+
+@cache
+def _check_kernels() -> ModuleType:
+    return importlib.import_module("protocol.check_kernels")
+
+
+def landmarks_problem(means: np.ndarray, covs: np.ndarray, labels: np.ndarray,
+                      compiled: bool = COMPILED_CHECK) -> str | None:
+    """What is wrong with a consensus state's landmark arrays, or None: an entry not
+    finite (in any slot), a used slot's covariance not symmetric or not positive
+    definite, a label below -1. ``compiled``: in one pass through
+    ``protocol.check_kernels`` (numba); else with numpy, the reference.
+
+    means : (N, M, 2);  covs : (N, M, 2, 2);  labels : (N, M)
+    """
+    if compiled:
+        return _PROBLEMS[_check_kernels().landmarks_problem(means, covs, labels)]
+    if not np.isfinite(means).all():
+        return _PROBLEMS[1]
+    if not np.isfinite(covs).all():
+        return _PROBLEMS[2]
+    if (labels < -1).any():
+        return _PROBLEMS[5]
+    # Over every slot, masked afterwards: cheaper than gathering the used ones.
+    sxx, sxy, syx, syy = covs[..., 0, 0], covs[..., 0, 1], covs[..., 1, 0], covs[..., 1, 1]
+    used = labels >= 0
+    with np.errstate(invalid="ignore", over="ignore"):
+        if (used & (np.abs(sxy - syx) > 1e-9 * (np.abs(sxx) + np.abs(syy)))).any():
+            return _PROBLEMS[3]
+        ok = (sxx > 0) & (syy > 0) & (sxx * syy - sxy * sxy > 0)
+    if (used & ~ok).any():
+        return _PROBLEMS[4]
+    return None
 
 
 def _sym_pd(name: str, sxx: np.ndarray, sxy: np.ndarray, syy: np.ndarray) -> None:
@@ -184,8 +230,9 @@ class ConsensusMsg:
     change: float = scalar(float, low=-1.0)
     log_w: np.ndarray = array(*F64, shape=("N",))
     poses: np.ndarray = array(*F64, shape=("N", 3))
-    means: np.ndarray = array(*FLOAT, shape=("N", "M", 2))
-    covs: np.ndarray = array(*FLOAT, shape=("N", "M", 2, 2))
+    # finite: checked with the covariances, by landmarks_problem
+    means: np.ndarray = array(*FLOAT, shape=("N", "M", 2), finite=False)
+    covs: np.ndarray = array(*FLOAT, shape=("N", "M", 2, 2), finite=False)
     labels: np.ndarray = array(*I64, shape=("N", "M"))  # -1: empty slot
     counts: np.ndarray = array("<i2", shape=("N", "M"))  # existence evidence
     det_ids: np.ndarray = array(*I32, shape=("D",))
@@ -199,19 +246,9 @@ class ConsensusMsg:
         dims = validate(self)
         if dims["N"] == 0:
             raise ProtocolError("field 'log_w': empty particle set")
-        # Over every slot, masked afterwards: cheaper than gathering the used ones.
-        c = self.covs
-        sxx, sxy, syx, syy = c[..., 0, 0], c[..., 0, 1], c[..., 1, 0], c[..., 1, 1]
-        used = self.labels >= 0
-        with np.errstate(invalid="ignore", over="ignore"):
-            asym = np.abs(sxy - syx) > 1e-9 * (np.abs(sxx) + np.abs(syy))
-            if (asym & used).any():
-                raise ProtocolError("field 'covs': a covariance is not symmetric")
-            ok = (sxx > 0) & (syy > 0) & (sxx * syy - sxy * sxy > 0)
-        if (used & ~ok).any():
-            raise ProtocolError("field 'covs': a covariance is not positive definite")
-        if (self.labels < -1).any():
-            raise ProtocolError("field 'labels': labels are -1 or non-negative")
+        problem = landmarks_problem(self.means, self.covs, self.labels)
+        if problem is not None:
+            raise ProtocolError(problem)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
