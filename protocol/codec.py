@@ -137,6 +137,26 @@ class Header:
 
 
 _HEADER_FIELDS = ("kind", "sender", "t", "iteration")
+# The header fields come first in what ``encode`` writes: peek reads them from the
+# payload's first bytes, and from the whole payload only if they are not all there.
+_PEEK_PREFIX = 512
+
+
+def _header_fields(data: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """The header fields found in a msgpack map; raises msgpack.OutOfData if ``data``
+    ends before they are all read (or, where a kind lacks some, before the map ends)."""
+    found: dict[str, Any] = {}
+    unpacker = msgpack.Unpacker(raw=False, max_buffer_size=max(len(data), 1))
+    unpacker.feed(data)
+    for _ in range(unpacker.read_map_header()):
+        key = unpacker.unpack()
+        if key in _HEADER_FIELDS:
+            found[key] = unpacker.unpack()
+            if len(found) == len(_HEADER_FIELDS):
+                break
+        else:
+            unpacker.skip()
+    return found
 
 
 def peek(payload: bytes | bytearray | memoryview) -> Header:
@@ -145,18 +165,13 @@ def peek(payload: bytes | bytearray | memoryview) -> Header:
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise ProtocolError(f"payload of {len(payload)} bytes exceeds the limit of "
                             f"{MAX_PAYLOAD_BYTES}")
-    found: dict[str, Any] = {}
     try:
-        unpacker = msgpack.Unpacker(raw=False, max_buffer_size=max(len(payload), 1))
-        unpacker.feed(payload)
-        for _ in range(unpacker.read_map_header()):
-            key = unpacker.unpack()
-            if key in _HEADER_FIELDS:
-                found[key] = unpacker.unpack()
-                if len(found) == len(_HEADER_FIELDS):
-                    break
-            else:
-                unpacker.skip()
+        try:
+            found = _header_fields(memoryview(payload)[:_PEEK_PREFIX])
+        except msgpack.OutOfData:
+            if len(payload) <= _PEEK_PREFIX:
+                raise
+            found = _header_fields(payload)
     except Exception as err:  # msgpack raises many types for bad bytes
         raise ProtocolError(f"not a msgpack message: {type(err).__name__}") from None
     kind, sender = found.get("kind"), found.get("sender")

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from types import SimpleNamespace
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -14,7 +15,7 @@ from agents.agent import Phase
 from agents.gate import SenseGate
 from agents.inbox import Envelope, Inbox
 from agents.process import Recent
-from protocol import ConsensusDone, ProtocolError, decode, encode, peek
+from protocol import ConsensusDone, Header, ProtocolError, decode, encode, peek
 from protocol.accounting import ANY, COLUMNS, Ledger, traffic_table
 from protocol.keys import (
     agent_key,
@@ -101,6 +102,18 @@ def test_peek_reads_the_routing_header_only() -> None:
     for bad in (b"", b"\x80", b"\x81\xa4kind\x01", bytes(64)):
         with pytest.raises(ProtocolError):
             peek(bad)
+
+
+def test_peek_finds_header_fields_beyond_the_first_bytes() -> None:
+    # A long run id pushes sender, t and iteration past the bytes read first.
+    msg = consensus_msg(random_particles(25, 40), sender=4, t=9, iteration=7, run="r" * 2000)
+    assert peek(encode(msg)) == Header("consensus", 4, 9, 7)
+    # The fields in another order than encode's (a foreign writer), arrays first.
+    body = {"v": 1, "kind": "consensus", "means": b"\0" * 5000, "sender": 4, "t": 9,
+            "iteration": 7}
+    assert peek(msgpack.packb(body, use_bin_type=True)) == Header("consensus", 4, 9, 7)
+    with pytest.raises(ProtocolError):  # cut inside the fields
+        peek(msgpack.packb(body, use_bin_type=True)[:3000])
 
 
 # --- accounting ------------------------------------------------------------------------
