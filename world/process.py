@@ -150,19 +150,30 @@ class WorldProcess:
                     self.bus.put(world_key(self.run_id, STATS), encode(stats))
 
     def _step_to_the_end(self) -> None:
+        """Publish every timestep. The world does not depend on the agents, so each
+        timestep is computed while they work on the one before: off the critical path
+        of a lock-step run."""
         period = self.world.scenario.sensor.period / self.stepping.rate
         start = time.monotonic()
-        while (ws := self.world.step()) is not None:
-            # a drop asked for from now on applies to the next timestep computed
-            self._next_t, self._over = ws.t + 1, ws.final
+        ws = self._compute()
+        while ws is not None:
             if self.stepping.realtime:
                 self._pump_until(start + ws.t * period)
             self._publish(ws)
+            ahead = None if ws.final else self._compute()
             if not self.stepping.realtime or ws.final:
                 self._await_reports(ws.t)
             if not self.alive:
                 log.warning("every agent has left; the run ends at timestep %d", ws.t)
                 break
+            ws = ahead
+
+    def _compute(self) -> WorldStep | None:
+        """The next timestep; a drop asked for from now on applies to the one after."""
+        ws = self.world.step()
+        if ws is not None:
+            self._next_t, self._over = ws.t + 1, ws.final
+        return ws
 
     # --- set-up -------------------------------------------------------------------------
 
