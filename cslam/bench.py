@@ -16,25 +16,31 @@ from typing import Any
 
 
 def scaling_figure(result: dict[str, Any], path: Path) -> Path:
-    """Wall seconds per timestep and real-time factor against the robot count."""
+    """Wall seconds per timestep and real-time factor against the robot count, for
+    separate teams (``scaling_detail``) and, if measured, one team
+    (``scaling_one_team_detail``)."""
     from cslam.plots import new_figure, save
 
     fig, axes = new_figure(1, 2, width=9.0, row_height=3.2)
     robots = sorted(int(k) for k in result["scaling_detail"])
-    per = [result["scaling_detail"][str(k)]["wall_s_per_timestep"] for k in robots]
-    rtf = [result["scaling_detail"][str(k)]["realtime_factor"] for k in robots]
-    for ax, series, label in ((axes[0, 0], per, "wall s per timestep"),
-                              (axes[0, 1], rtf, "real-time factor")):
-        med = [s["median"] for s in series]
-        err = [[m - s["min"] for m, s in zip(med, series, strict=True)],
-               [s["max"] - m for m, s in zip(med, series, strict=True)]]
-        ax.errorbar(robots, med, yerr=err, marker="o", capsize=3)
+    curves = [("separate teams of 4", result["scaling_detail"])]
+    if "scaling_one_team_detail" in result:
+        curves.append(("one team", result["scaling_one_team_detail"]))
+    for label, detail in curves:
+        for ax, key in ((axes[0, 0], "wall_s_per_timestep"), (axes[0, 1], "realtime_factor")):
+            series = [detail[str(k)][key] for k in robots]
+            med = [s["median"] for s in series]
+            err = [[m - s["min"] for m, s in zip(med, series, strict=True)],
+                   [s["max"] - m for m, s in zip(med, series, strict=True)]]
+            ax.errorbar(robots, med, yerr=err, marker="o", capsize=3, label=label)
+    for ax, label in ((axes[0, 0], "wall s per timestep"), (axes[0, 1], "real-time factor")):
         ax.set_xlabel("robots")
         ax.set_ylabel(label)
         ax.set_xticks(robots)
         ax.grid(alpha=0.3)
-    linear = [per[0]["median"] * k / robots[0] for k in robots]
-    axes[0, 0].plot(robots, linear, "--", color="grey", label="linear from 4")
+    first = result["scaling_detail"][str(robots[0])]["wall_s_per_timestep"]["median"]
+    axes[0, 0].plot(robots, [first * k / robots[0] for k in robots], "--", color="grey",
+                    label="linear from 4")
     axes[0, 0].legend()
     fig.suptitle("cslam run, lock-step, on this machine")
     return save(fig, path)

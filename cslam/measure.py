@@ -9,7 +9,9 @@ neighbours), ``consensus_iteration_ms`` (25 particles, 100 landmarks, two agent
 processes over Zenoh), ``bytes_per_iteration`` (one particle set, full and compact),
 ``compact_bytes_ratio`` (bytes per timestep, compact over full, default scenario),
 ``realtime_factor`` (default `cslam run`), ``scaling`` (robots -> wall seconds per
-timestep of `cslam run`, lock-step).
+timestep of `cslam run`, lock-step, separate teams of 4: each robot's work that of the
+paper world) and ``scaling_one_team`` (the same, one team: maps and neighbourhoods grow
+with the world).
 """
 
 from __future__ import annotations
@@ -38,7 +40,10 @@ from world.simulation import World
 
 OBSERVED = 10  # landmarks in range at the filter benchmark's map density
 LANDMARKS = 100  # per particle, in the consensus benchmarks
-SCALING_SCENARIOS = {4: "paper", 8: "tiles8", 16: "tiles16", 32: "tiles32"}
+# Scaling: the paper scenario and its tiled copies (world.tiles), as separate teams (each
+# robot's work that of the paper world: what the runtime adds) and as one team.
+TEAMS = {4: "paper", 8: "teams8", 16: "teams16", 32: "teams32"}
+ONE_TEAM = {4: "paper", 8: "tiles8", 16: "tiles16", 32: "tiles32"}
 
 
 def stats(values: list[float]) -> dict[str, float]:
@@ -304,15 +309,14 @@ def timed_run(args: list[str]) -> tuple[float, dict]:
         return wall, json.loads((Path(work) / "r" / "summary.json").read_text())
 
 
-def scaling(robot_counts: list[int], steps: int, repeats: int) -> dict[str, Any]:
-    """Wall seconds per timestep and real-time factor of `cslam run` (lock-step) on the
-    paper scenario and its tiled copies."""
+def scaling(scenarios: dict[int, str], steps: int, repeats: int) -> dict[str, Any]:
+    """Wall seconds per timestep and real-time factor of `cslam run` (lock-step) on
+    each scenario, by robot count."""
     out: dict[str, Any] = {}
-    for k in robot_counts:
+    for k, scenario in scenarios.items():
         walls, per_step, rtf = [], [], []
         for _ in range(repeats):
-            wall, summary = timed_run([f"--scenario={SCALING_SCENARIOS[k]}",
-                                       f"--steps={steps}"])
+            wall, summary = timed_run([f"--scenario={scenario}", f"--steps={steps}"])
             done, run_wall = summary["totals"]["steps"], summary["totals"]["wall_s"]
             walls.append(wall)
             # Per timestep from the first timestep on: process start-up (k agents
@@ -393,10 +397,16 @@ def run_bench(quick: bool) -> dict[str, Any]:
           f"{shown(stats(run_walls), ' s', 1)} from the first timestep to the last; "
           f"real-time factor {result['realtime_factor']:.1f} (target >= 10), "
           f"{result['realtime_factor_with_startup']:.1f} with start-up", flush=True)
-    print("cslam run vs robot count (lock-step), wall s per timestep", flush=True)
-    result["scaling_detail"] = scaling([4, 8, 16, 32], 30 if quick else 150, 1 if quick else 3)
-    result["scaling"] = {k: v["wall_s_per_timestep"]["median"]
-                         for k, v in result["scaling_detail"].items()}
+    steps, repeats = (30, 1) if quick else (150, 3)
+    print("cslam run vs robot count (lock-step), separate teams of 4 (teams*): wall s per "
+          "timestep", flush=True)
+    teams = scaling(TEAMS, steps, repeats)
+    print("the same, one team (tiles*)", flush=True)
+    one = {"4": teams["4"],  # the paper scenario is the 4-robot point of both
+           **scaling({k: v for k, v in ONE_TEAM.items() if k != 4}, steps, repeats)}
+    for key, detail in (("scaling", teams), ("scaling_one_team", one)):
+        result[f"{key}_detail"] = detail
+        result[key] = {k: v["wall_s_per_timestep"]["median"] for k, v in detail.items()}
     return result
 
 

@@ -16,10 +16,13 @@ def test_compact_particle_sets_are_smaller_and_deltas_smaller_still() -> None:
 
 def test_scaling_figure_is_a_png(tmp_path: Path) -> None:
     spread = {"median": 1.0, "min": 0.9, "max": 1.1}
-    result = {"scaling_detail": {str(k): {"wall_s_per_timestep": spread,
-                                          "realtime_factor": spread} for k in (4, 8)}}
-    path = scaling_figure(result, tmp_path / "s.png")
-    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    detail = {str(k): {"wall_s_per_timestep": spread, "realtime_factor": spread}
+              for k in (4, 8)}
+    for result in ({"scaling_detail": detail},
+                   {"scaling_detail": detail, "scaling_one_team_detail": detail}):
+        path = scaling_figure(result, tmp_path / "s.png")
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        path.unlink()
 
 
 def test_the_zenoh_iteration_runs_between_two_processes() -> None:

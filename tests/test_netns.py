@@ -90,10 +90,14 @@ port = free_port()
 server = open_session(build_config([], [f"tcp/127.0.0.1:{port}"]))
 client = open_session(build_config([f"tcp/127.0.0.1:{port}"], ["tcp/127.0.0.1:0"]))
 names = lambda: [open(f"/proc/self/task/{t}/comm").read() for t in os.listdir("/proc/self/task")]
-until = time.monotonic() + 10
-while not any(n.startswith("rx-") for n in names()) and time.monotonic() < until:
+count = lambda: sum(n.startswith("rx-") for n in names())
+# Zenoh starts its threads one by one: wait until none has come for half a second.
+until, seen, since = time.monotonic() + 20, count(), time.monotonic()
+while time.monotonic() < until and (seen == 0 or time.monotonic() < since + 0.5):
     time.sleep(0.05)
-print(sum(n.startswith("rx-") for n in names()))
+    if count() != seen:
+        seen, since = count(), time.monotonic()
+print(seen)
 """
 
 
