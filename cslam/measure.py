@@ -34,7 +34,7 @@ from agents.compact import CompactCodec
 from agents.fastslam import FilterParams, predict, slam_step
 from agents.particles import ParticleSet
 from agents.se2 import wrap_angle
-from protocol import AgentConfig, ConsensusMsg, SensorData, decode, encode
+from protocol import AgentConfig, ConsensusMsg, SensorData, decode, encode, peek
 from world.scenario import Scenario, load_scenario, parse_scenario
 from world.simulation import World
 
@@ -163,12 +163,19 @@ def consensus_local_ms(n: int, method: str, neighbours: int, rounds: int = 20) -
         a.ps = mapped_particles(n, landmarks, rng)
         a.ps.log_w = rng.normal(0, 1, n)
         a.ps.normalise()
-        a.frame = 1  # already merged: every iteration fuses
+        # Merged: each knows its frame in robot 1's, so it takes that frame at the
+        # first iteration (a fresh agent's frame is set by its first sensor data).
+        a.frames.add(k, 1, np.zeros(3))
         agents[k] = a
     outs = {k: a.handle(Received(SENSE, 0, encode(_sense(k, [j for j in ids if j != k]))), 0.0)
             for k, a in agents.items()}
     times = []
     for _ in range(rounds):
+        # Merged robots reach their average at once and stop (the tolerance): nudged
+        # apart before every round, they go on iterating.
+        for a in agents.values():
+            a.ps.log_w = a.ps.log_w + rng.normal(0.0, 0.1, n)
+            a.ps.normalise()
         started = time.perf_counter()
         new: dict[int, list] = {k: [] for k in ids}
         for k, a in agents.items():
@@ -179,6 +186,9 @@ def consensus_local_ms(n: int, method: str, neighbours: int, rounds: int = 20) -
                             new[k] += a.handle(Received(CONSENSUS, j, s.payload), 0.0)
         outs = new
         times.append((time.perf_counter() - started) / len(ids))
+        if not all(any(s.channel == CONSENSUS and peek(s.payload).kind == ConsensusMsg.KIND
+                       for s in out) for out in outs.values()):
+            raise RuntimeError("the consensus stopped: the measure would time nothing")
     return float(np.median(times) * 1e3)
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from cslam.bench import scaling_figure
-from cslam.measure import bytes_per_iteration, zenoh_iteration_ms
+from cslam.measure import bytes_per_iteration, consensus_local_ms, zenoh_iteration_ms
 
 
 def test_compact_particle_sets_are_smaller_and_deltas_smaller_still() -> None:
@@ -28,3 +28,9 @@ def test_scaling_figure_is_a_png(tmp_path: Path) -> None:
 def test_the_zenoh_iteration_runs_between_two_processes() -> None:
     ms = zenoh_iteration_ms(25, 20)
     assert 0.0 < ms["min"] <= ms["median"] <= ms["max"] < 1000.0
+
+
+def test_the_local_consensus_iteration_times_real_iterations() -> None:
+    # Robots that stopped iterating would be timed at nothing: the measure says so.
+    for method in ("posterior", "weight"):
+        assert consensus_local_ms(25, method, 2, rounds=4) > 0.05
