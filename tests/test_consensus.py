@@ -219,21 +219,23 @@ def test_a_neighbour_without_landmarks_changes_nothing_but_weights() -> None:
     np.testing.assert_allclose(mine.covs, before.covs)
 
 
+def holey(rng: np.random.Generator, seed: int, labels: int) -> ParticleSet:
+    """6 particles of 8 slots, about a third empty, labelled from 0..labels-1."""
+    ps = random_particles(6, 8, seed=seed)
+    ps.labels = np.where(rng.random(ps.labels.shape) < 0.3, -1,
+                         rng.permutation(labels)[:8][None, :].repeat(6, 0))
+    return ps
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 10_000), st.integers(1, 3))
 def test_compiled_fusion_and_state_change_give_the_numpy_reference_results(
         seed: int, neighbours: int) -> None:
     pytest.importorskip("numba")
     rng = np.random.default_rng(seed)
-
-    def holey(s: int) -> ParticleSet:
-        ps = random_particles(6, 8, seed=s)
-        ps.labels = np.where(rng.random(ps.labels.shape) < 0.3, -1,
-                             rng.permutation(12)[:8][None, :].repeat(6, 0))
-        return ps
-
-    mine = holey(seed)
-    views = [view_of(mine, holey(seed + 1 + k), 0.2, robot=k + 2) for k in range(neighbours)]
+    mine = holey(rng, seed, 12)
+    views = [view_of(mine, holey(rng, seed + 1 + k, 12), 0.2, robot=k + 2)
+             for k in range(neighbours)]
     reference, compiled = mine.copy(), mine.copy()
     fuse_landmarks(reference, views, 1.0 - 0.2 * neighbours)
     fuse_landmarks(compiled, views, 1.0 - 0.2 * neighbours, compiled=True)
@@ -262,16 +264,14 @@ def test_compiled_missing_landmark_search_gives_the_numpy_reference_result(
     pytest.importorskip("numba")
     rng = np.random.default_rng(seed)
 
-    def holey(s: int) -> ParticleSet:
-        ps = random_particles(6, 8, seed=s)
-        ps.labels = np.where(rng.random(ps.labels.shape) < 0.3, -1,
-                             rng.permutation(16)[:8][None, :].repeat(6, 0))
+    def crowded(s: int) -> ParticleSet:
+        ps = holey(rng, s, 16)
         ps.means = rng.uniform(-6, 6, ps.means.shape)  # close enough for the gate to bite
         ps.counts = rng.integers(0, 4, ps.counts.shape).astype(np.int16)
         return ps
 
-    mine = holey(seed)
-    views = [view_of(mine, holey(seed + 1 + k), 0.2, robot=k + 2) for k in range(neighbours)]
+    mine = crowded(seed)
+    views = [view_of(mine, crowded(seed + 1 + k), 0.2, robot=k + 2) for k in range(neighbours)]
     reference, compiled = mine.copy(), mine.copy()
     added = add_missing_landmarks(reference, views, min_count, gate)
     assert add_missing_landmarks(compiled, views, min_count, gate, compiled=True) == added
