@@ -666,7 +666,8 @@ class Agent:
         covs = ps.covs[b, used]
         peers = sorted(set(traffic.sent) | set(traffic.recv))
         nbrs = step.neighbours
-        return Report(
+        return unchecked(
+            Report,
             run=self.config.run, sender=self.robot, t=step.sense.t, time=step.sense.time,
             mode="multi" if step.fused else "single", frame=self.frame,
             transform=self.T_own.copy(), pose=ps.poses[b].copy(),
