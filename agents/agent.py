@@ -513,6 +513,8 @@ class Agent:
         the frame is adopted when that evidence is ready, or at once when the frame table
         already links the two frames (communication type 3)."""
         best: tuple[int, tuple[np.ndarray, np.ndarray], ConsensusMsg] | None = None
+        if all(m.frame >= self.frame for m in msgs):
+            return False  # the usual case once merged: nothing to compute
         my_w = self.ps.weights()
         my_pose, my_cov = mean_pose(self.ps.poses, my_w), pose_covariance(self.ps.poses, my_w)
         for m in msgs:
