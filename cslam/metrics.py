@@ -92,9 +92,14 @@ def match_landmarks(est: np.ndarray, truth: np.ndarray,
     """
     est = np.asarray(est, dtype=float).reshape(-1, 2)
     truth = np.asarray(truth, dtype=float).reshape(-1, 2)
-    if not (len(est) and len(truth)):
+    finite = np.isfinite(est).all(axis=1)
+    if not (finite.any() and len(truth)):
         return _NO_MATCH, _NO_MATCH
-    d = cdist(est, truth)  # (M, L)
+    # Only true landmarks in the estimates' bounding box (grown by the gate) can match:
+    # a robot's map covers a part of a large world.
+    lo, hi = est[finite].min(axis=0) - gate, est[finite].max(axis=0) + gate
+    near = np.flatnonzero(((truth >= lo) & (truth <= hi)).all(axis=1))
+    d = cdist(est, truth[near])  # (M, L')
     ok = d <= gate  # NaN distances are never within the gate
     # Only estimates and landmarks with some partner inside the gate take part.
     rows = np.flatnonzero(ok.any(axis=1))
@@ -109,7 +114,7 @@ def match_landmarks(est: np.ndarray, truth: np.ndarray,
     big = (min(ok.shape) + 1) * max(float(d[ok].max()), 1.0)
     r, c = linear_sum_assignment(np.where(ok, d, big))
     keep = ok[r, c]
-    return rows[r[keep]], cols[c[keep]]
+    return rows[r[keep]], near[cols[c[keep]]]
 
 
 @dataclass(frozen=True, slots=True)

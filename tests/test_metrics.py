@@ -116,6 +116,16 @@ def test_far_spurious_estimate_does_not_steal_a_match() -> None:
     assert ti.tolist() == [0]
 
 
+def test_matches_name_the_landmarks_of_the_whole_world() -> None:
+    # A map covering a corner of a large world: the far landmarks are passed over, and
+    # the matches still index the full landmark list.
+    truth = np.array([[500.0, 500.0], [0.0, 0.0], [-400.0, 3.0], [10.0, 0.0], [7.0, 14.0]])
+    est = np.array([[9.0, 0.5], [np.nan, 0.0], [0.5, 0.0], [7.0, 18.0]])
+    ei, ti = match_landmarks(est, truth, gate=5.0)
+    assert dict(zip(ei.tolist(), ti.tolist(), strict=True)) == {0: 3, 2: 1, 3: 4}
+    assert match_landmarks(est[1:2], truth, 5.0)[0].size == 0  # only NaN: no match
+
+
 def test_lone_far_estimate_is_not_matched() -> None:
     ei, ti = match_landmarks(np.array([[100.0, 100.0]]), np.array([[0.0, 0.0]]), 5.0)
     assert ei.size == 0 and ti.size == 0
