@@ -8,11 +8,13 @@ Before timestep 0 it waits for every robot's agent (and, if asked, a recorder) t
 alive.
 
 Link drops: ``Control`` requests (`cslam drop`, `cslam restore`) come as queries on the
-control keys; each is validated, applied to the link strengths from the next timestep
-on, and answered (with what was done, or why not). Drops of the scenario file and live
-ones alike are published on ``world/events`` as ``drop`` and ``restore`` events at the
-timestep they begin and end; so is every message the world rejects (a ``rejected``
-event, counted, with its sender and reason), as it happens.
+control keys; each is validated, applied to the link strengths from the first timestep
+not yet computed on (the world computes each timestep while the agents work on the one
+before), and answered (with what was done, from which timestep, or why not). Drops of
+the scenario file and live ones alike are published on ``world/events`` as ``drop``
+and ``restore`` events at the timestep they begin and end; so is every message the
+world rejects (a ``rejected`` event, counted, with its sender and reason), as it
+happens.
 
 Stepping: in lock-step it publishes t + 1 once every live agent that was in step has
 reported t, or the step deadline passed (an agent that missed it is not waited for
@@ -301,7 +303,7 @@ class WorldProcess:
     # --- link drops and events ----------------------------------------------------------
 
     def _on_control(self, req: Request) -> None:
-        """Apply a drop or restore from the next timestep on, and answer it."""
+        """Apply a drop or restore from the next timestep computed on, and answer it."""
         sender = req.key.robot
         self.ledger.received(sender, CONTROL, len(req.payload))
         try:
