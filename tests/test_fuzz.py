@@ -132,12 +132,6 @@ def _agent_reports(world: FakeWorld, steps: int, fuzz: bool) -> list[Report]:
     return reports
 
 
-@pytest.fixture
-def procs() -> Iterator[Processes]:
-    with Processes() as p:
-        yield p
-
-
 @contextlib.contextmanager
 def fake_world(procs: Processes) -> Iterator[FakeWorld]:
     world = FakeWorld(new_run_id(), procs, deadline_s=0.5)
