@@ -21,7 +21,15 @@ import numpy as np
 
 from protocol.errors import ProtocolError
 from protocol.messages import MESSAGE_TYPES, Message
-from protocol.schema import SCHEMA_VERSION, WIRE_DTYPES, ArraySpec
+from protocol.schema import (
+    SCHEMA_VERSION,
+    WIRE_DTYPES,
+    ArraySpec,
+    ScalarSpec,
+    check_finite,
+    check_scalar,
+    check_shape,
+)
 
 MAX_PAYLOAD_BYTES = 64 << 20
 _MAX_ELEMENTS = 1 << 28
@@ -45,14 +53,17 @@ def encode(msg: Message) -> bytes:
 _NP_DTYPES = {d: np.dtype(d) for d in WIRE_DTYPES}
 
 
-def _unpack_array(name: str, raw: Any) -> np.ndarray:
-    if not (isinstance(raw, list) and len(raw) == 3):
+def _unpack_array(name: str, raw: Any, spec: ArraySpec, dims: dict[str, int]) -> np.ndarray:
+    """The array of field ``name`` from its wire form, checked against ``spec`` before a
+    byte is read (binding its named dimensions in ``dims``)."""
+    if not (raw.__class__ is list and len(raw) == 3):
         raise ProtocolError(f"field {name!r}: expected [dtype, shape, bytes]")
     dtype, shape, data = raw
-    dt = _NP_DTYPES.get(dtype) if isinstance(dtype, str) else None
-    if dt is None:
-        raise ProtocolError(f"field {name!r}: dtype {dtype!r} not allowed")
-    if not isinstance(shape, list) or len(shape) > 8:
+    if dtype.__class__ is not str or dtype not in spec.dtypes:
+        if dtype.__class__ is not str or dtype not in WIRE_DTYPES:
+            raise ProtocolError(f"field {name!r}: dtype {dtype!r} not allowed")
+        raise ProtocolError(f"field {name!r}: dtype {dtype} not in {spec.dtypes}")
+    if shape.__class__ is not list or len(shape) > 8:
         raise ProtocolError(f"field {name!r}: bad shape {shape!r}")
     count = 1
     for n in shape:
@@ -61,29 +72,39 @@ def _unpack_array(name: str, raw: Any) -> np.ndarray:
         count *= n
         if count > _MAX_ELEMENTS:
             raise ProtocolError(f"field {name!r}: array too large")
-    if not isinstance(data, bytes):
+    check_shape(name, shape, spec, dims)
+    if data.__class__ is not bytes:
         raise ProtocolError(f"field {name!r}: data is not bytes")
+    dt = _NP_DTYPES[dtype]
     if len(data) != count * dt.itemsize:
         raise ProtocolError(f"field {name!r}: {len(data)} bytes for shape {shape} of {dtype}")
     arr = np.frombuffer(data, dtype=dt).reshape(shape)
     if dt.kind == "b" and arr.size and arr.view(np.uint8).max() > 1:
         raise ProtocolError(f"field {name!r}: booleans must be 0 or 1")
+    check_finite(name, arr, spec)
     return arr
 
 
+_ABSENT = object()
+
+
 @cache
-def _layout(cls: type) -> dict[str, tuple[bool, bool]]:
-    """Each field of a message class: whether it is an array, whether it is required."""
-    return {f.name: (isinstance(f.metadata["spec"], ArraySpec),
-                     f.default is MISSING and f.default_factory is MISSING)
-            for f in fields(cls)}
+def _layout(cls: type) -> tuple[tuple[str, ArraySpec | ScalarSpec, Any], ...]:
+    """Each field of a message class: its name, its spec and its default (``_ABSENT``
+    if it is required)."""
+    return tuple((f.name, f.metadata["spec"],
+                  f.default if f.default is not MISSING
+                  else f.default_factory() if f.default_factory is not MISSING else _ABSENT)
+                 for f in fields(cls))
 
 
 def decode(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD_BYTES,
            expect: type | None = None) -> Message:
     """Parse and validate one message. Arrays of the result are read-only views.
 
-    ``expect`` restricts the accepted message type.
+    ``expect`` restricts the accepted message type. Each field is checked against its
+    spec as it is unpacked, then the class's rules across fields run (``check``): the
+    same checks as building the message, without doing the field checks twice.
     """
     size = len(payload)
     if size > max_bytes:
@@ -106,23 +127,34 @@ def decode(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD
     if expect is not None and cls is not expect:
         raise ProtocolError(f"unexpected message kind {kind!r}")
     layout = _layout(cls)
-    extra = body.keys() - layout.keys()
-    if extra:
+    if len(body) > len(layout) or not body.keys() <= _names(cls):
+        extra = body.keys() - _names(cls)
         raise ProtocolError(f"unknown field {sorted(map(str, extra))[0]!r} in {kind}")
-    kwargs: dict[str, Any] = {}
-    for name, (is_array, required) in layout.items():
-        if name not in body:
-            if required:
-                raise ProtocolError(f"missing field {name!r} in {kind}")
-            continue
-        raw = body[name]
-        kwargs[name] = _unpack_array(name, raw) if is_array else raw
+    msg = object.__new__(cls)
+    dims: dict[str, int] = {}
     try:
-        return cls(**kwargs)
+        for name, spec, default in layout:
+            raw = body.get(name, _ABSENT)
+            if raw is _ABSENT:
+                if default is _ABSENT:
+                    raise ProtocolError(f"missing field {name!r} in {kind}")
+                value = default
+            elif spec.__class__ is ArraySpec:
+                value = _unpack_array(name, raw, spec, dims)  # type: ignore[arg-type]
+            else:
+                value = check_scalar(name, raw, spec)  # type: ignore[arg-type]
+            object.__setattr__(msg, name, value)
+        msg.check(dims)
     except ProtocolError:
         raise
     except Exception as err:  # validation of odd values must never escape as a crash
         raise ProtocolError(f"invalid {kind}: {type(err).__name__}") from None
+    return msg
+
+
+@cache
+def _names(cls: type) -> frozenset[str]:
+    return frozenset(f.name for f in fields(cls))
 
 
 @dataclass(frozen=True, slots=True)

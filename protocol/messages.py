@@ -20,7 +20,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from protocol.errors import ProtocolError
-from protocol.schema import array, scalar, strings, validate
+from protocol.schema import Validated, array, scalar, strings
 
 WORLD_ID = 0
 METHODS = ("single", "no-consensus", "weight", "posterior")
@@ -135,7 +135,7 @@ def _unique_ids(name: str, ids: np.ndarray) -> None:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class AgentConfig:
+class AgentConfig(Validated):
     """Everything an agent needs to know about its run (published by the world)."""
 
     KIND: ClassVar[str] = "config"
@@ -167,14 +167,13 @@ class AgentConfig:
     proposal: str = scalar(str, choices=PROPOSALS, default="fastslam1")
     encoding: str = scalar(str, choices=ENCODINGS, default="full")  # of consensus messages
 
-    def __post_init__(self) -> None:
-        validate(self)
+    def check(self, dims: dict[str, int]) -> None:
         if self.gate_new < self.gate_known:
             raise ProtocolError("field 'gate_new': must not be below gate_known")
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class SensorData:
+class SensorData(Validated):
     """One robot's data for one timestep: the controls since the last timestep (noisy,
     as the robot's odometry reports them), its landmark observations, its detections of
     other robots and its current radio neighbours."""
@@ -196,8 +195,7 @@ class SensorData:
     nbr_strength: np.ndarray = array(*F64, shape=("J",))
     final: bool = scalar(bool)  # the last timestep of the run
 
-    def __post_init__(self) -> None:
-        validate(self)
+    def check(self, dims: dict[str, int]) -> None:
         if (self.dts < 0).any():
             raise ProtocolError("field 'dts': negative duration")
         if (self.obs[:, 0] < 0).any() or (self.det[:, 0] < 0).any():
@@ -210,7 +208,7 @@ class SensorData:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class ConsensusMsg:
+class ConsensusMsg(Validated):
     """A robot's state for iteration ``iteration`` of the consensus at timestep ``t``.
 
     The particle set is in the sender's current frame (``frame``: a frame id, see
@@ -242,8 +240,7 @@ class ConsensusMsg:
     frame_to: np.ndarray = array(*FRAME_IDS, shape=("F",))
     frame_T: np.ndarray = array(*F64, shape=("F", 3))
 
-    def __post_init__(self) -> None:
-        dims = validate(self)
+    def check(self, dims: dict[str, int]) -> None:
         if dims["N"] == 0:
             raise ProtocolError("field 'log_w': empty particle set")
         problem = landmarks_problem(self.means, self.covs, self.labels)
@@ -252,7 +249,7 @@ class ConsensusMsg:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class ConsensusCompact:
+class ConsensusCompact(Validated):
     """A consensus state in the compact encoding: float32 landmarks with the three
     unique covariance entries, labels through a table, and, against a base (an earlier
     message of the sender's that every receiver holds, ``base_t``/``base_iteration``;
@@ -297,8 +294,7 @@ class ConsensusCompact:
     acks_t: np.ndarray = array(*I32, shape=("A",))
     acks_it: np.ndarray = array(*I32, shape=("A",))
 
-    def __post_init__(self) -> None:
-        dims = validate(self)
+    def check(self, dims: dict[str, int]) -> None:
         n, u = dims["N"], dims["U"]
         if n == 0:
             raise ProtocolError("field 'log_w': empty particle set")
@@ -320,7 +316,7 @@ class ConsensusCompact:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class ConsensusDone:
+class ConsensusDone(Validated):
     """The sender has stopped iterating at timestep ``t`` after ``iteration`` updates;
     its neighbours keep using the last state it sent."""
 
@@ -330,12 +326,10 @@ class ConsensusDone:
     t: int = scalar(int, low=0)
     iteration: int = scalar(int, low=0, high=1000)
 
-    def __post_init__(self) -> None:
-        validate(self)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class Report:
+class Report(Validated):
     """A robot's per-timestep report: its estimate and what the timestep cost.
 
     Pose and map are the best particle's, in frame ``frame``; ``transform`` is the
@@ -371,12 +365,10 @@ class Report:
     rejected: int = scalar(int, low=0)
     rejections: tuple[str, ...] = strings()  # "sender: reason" per rejected message
 
-    def __post_init__(self) -> None:
-        validate(self)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class GroundTruth:
+class GroundTruth(Validated):
     """The true state at timestep ``t``, for the recorder only (never sent to agents).
 
     ``links[a, b]`` is the signal strength between robots ``robot_ids[a]`` and
@@ -396,13 +388,12 @@ class GroundTruth:
     valid: np.ndarray = array("|b1", shape=("K",))
     final: bool = scalar(bool)
 
-    def __post_init__(self) -> None:
-        validate(self)
+    def check(self, dims: dict[str, int]) -> None:
         _unique_ids("robot_ids", self.robot_ids)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class WorldInfo:
+class WorldInfo(Validated):
     """The run as the world resolved it: true starts and landmarks, for the recorder."""
 
     KIND: ClassVar[str] = "world"
@@ -419,13 +410,12 @@ class WorldInfo:
     landmarks: np.ndarray = array(*F64, shape=("L", 2))
     match_gate: float = scalar(float, low=0.0)
 
-    def __post_init__(self) -> None:
-        validate(self)
+    def check(self, dims: dict[str, int]) -> None:
         _unique_ids("robot_ids", self.robot_ids)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class ProcessStats:
+class ProcessStats(Validated):
     """What one process of a run put on and took off the wire, sent when it leaves.
 
     Row r counts the payloads of kind ``kinds[r]`` exchanged with ``peers[r]`` (a robot
@@ -446,8 +436,7 @@ class ProcessStats:
     kinds: tuple[str, ...] = strings()
     rejections: tuple[str, ...] = strings()
 
-    def __post_init__(self) -> None:
-        validate(self)
+    def check(self, dims: dict[str, int]) -> None:
         if len(self.kinds) != len(self.peers):
             raise ProtocolError(f"field 'kinds': {len(self.kinds)} kinds for "
                                 f"{len(self.peers)} rows")
@@ -469,7 +458,7 @@ def _link_robots(name: str, robots: object) -> None:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class Control:
+class Control(Validated):
     """A request to the world to cut (``drop``) or give back (``restore``) radio links:
     the link of two robots, or with one id every link of that robot. A drop lasts
     ``duration`` seconds of simulated time from the timestep it applies at (0: until
@@ -483,15 +472,14 @@ class Control:
     robots: np.ndarray = array(*I32, shape=("R",))
     duration: float = scalar(float, low=0.0)
 
-    def __post_init__(self) -> None:
-        validate(self)
+    def check(self, dims: dict[str, int]) -> None:
         _link_robots("robots", self.robots.tolist())
         if self.action == "restore" and self.duration:
             raise ProtocolError("field 'duration': a restore has no duration")
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class RunEvent:
+class RunEvent(Validated):
     """One event of a run as a line of events.jsonl: a JSON object with ``kind``,
     ``time`` (s, or null), ``timestep`` (or null) and the event's own fields; ``drop``
     and ``restore`` name ``robots`` (one id: every link of that robot, or two). The
@@ -502,8 +490,7 @@ class RunEvent:
     sender: int = scalar(int, low=0, high=0)
     record: str = scalar(str)
 
-    def __post_init__(self) -> None:
-        validate(self)
+    def check(self, dims: dict[str, int]) -> None:
         if len(self.record) > _MAX_EVENT_CHARS:
             raise ProtocolError(f"field 'record': longer than {_MAX_EVENT_CHARS} characters")
         try:
@@ -528,7 +515,7 @@ class RunEvent:
 
 
 @dataclass(frozen=True, slots=True, eq=False)
-class Metrics:
+class Metrics(Validated):
     """The recorder's evaluation of rows of metrics.csv: robot ``robots[i]`` at timestep
     ``timesteps[i]`` has map error ``map_error[i]`` and position error ``pose_error[i]``
     (m; NaN where not known: no landmark matched, no true pose) and ``coverage[i]``
@@ -543,8 +530,7 @@ class Metrics:
     pose_error: np.ndarray = array(*F64, shape=("R",), finite=False)
     coverage: np.ndarray = array(*I32, shape=("R",))
 
-    def __post_init__(self) -> None:
-        validate(self)
+    def check(self, dims: dict[str, int]) -> None:
         for name in ("map_error", "pose_error"):
             v = getattr(self, name)
             if np.isinf(v).any() or (v < 0).any():

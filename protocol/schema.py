@@ -64,7 +64,9 @@ def strings(default: tuple[str, ...] = ()) -> Any:
     return field(default=default, metadata={"spec": ScalarSpec(tuple)})
 
 
-def _check_scalar(name: str, value: Any, spec: ScalarSpec) -> Any:
+def check_scalar(name: str, value: Any, spec: ScalarSpec) -> Any:
+    """``value`` checked against ``spec`` and normalised (a list of strings becomes a
+    tuple, an int given for a float a float); raises ``ProtocolError``."""
     kind = spec.kind
     if kind is tuple:
         if isinstance(value, list):
@@ -101,16 +103,13 @@ def _check_scalar(name: str, value: Any, spec: ScalarSpec) -> Any:
     return value
 
 
-def _check_array(name: str, value: Any, spec: ArraySpec, dims: dict[str, int]) -> np.ndarray:
-    if not isinstance(value, np.ndarray):
-        raise ProtocolError(f"field {name!r}: expected an array, got {type(value).__name__}")
-    dtype = value.dtype
-    if dtype.str not in spec.dtypes:
-        raise ProtocolError(f"field {name!r}: dtype {dtype.str} not in {spec.dtypes}")
-    shape = value.shape
+def check_shape(name: str, shape: tuple[int, ...] | list[int], spec: ArraySpec,
+                dims: dict[str, int]) -> None:
+    """``shape`` (of non-negative ints) against ``spec``, binding its named dimensions in
+    ``dims``; raises ``ProtocolError``."""
     if len(shape) != len(spec.shape):
         raise ProtocolError(f"field {name!r}: expected {len(spec.shape)} dimensions, got "
-                            f"shape {shape}")
+                            f"shape {tuple(shape)}")
     for axis, want in enumerate(spec.shape):
         got = shape[axis]
         if want.__class__ is int:
@@ -119,8 +118,21 @@ def _check_array(name: str, value: Any, spec: ArraySpec, dims: dict[str, int]) -
         elif dims.setdefault(want, got) != got:  # type: ignore[arg-type]
             raise ProtocolError(f"field {name!r}: dimension {want} is {got} here but "
                                 f"{dims[want]} elsewhere")  # type: ignore[index]
-    if spec.finite and dtype.kind == "f" and not np.isfinite(value).all():
+
+
+def check_finite(name: str, value: np.ndarray, spec: ArraySpec) -> None:
+    """Raise ``ProtocolError`` if ``spec`` wants finite values and ``value`` has others."""
+    if spec.finite and value.dtype.kind == "f" and value.size and not np.isfinite(value).all():
         raise ProtocolError(f"field {name!r}: contains NaN or infinity")
+
+
+def _check_array(name: str, value: Any, spec: ArraySpec, dims: dict[str, int]) -> np.ndarray:
+    if not isinstance(value, np.ndarray):
+        raise ProtocolError(f"field {name!r}: expected an array, got {type(value).__name__}")
+    if value.dtype.str not in spec.dtypes:
+        raise ProtocolError(f"field {name!r}: dtype {value.dtype.str} not in {spec.dtypes}")
+    check_shape(name, value.shape, spec, dims)
+    check_finite(name, value, spec)
     return value
 
 
@@ -146,10 +158,26 @@ def validate(msg: Any) -> dict[str, int]:
         if isinstance(spec, ArraySpec):
             _check_array(name, value, spec, dims)
         else:
-            clean = _check_scalar(name, value, spec)
+            clean = check_scalar(name, value, spec)
             if clean is not value:
                 object.__setattr__(msg, name, clean)
     return dims
+
+
+class Validated:
+    """Base of the message dataclasses: a message is checked when built, field by field
+    against the specs (``validate``) and then by its class's own rules across fields
+    (``check``). ``protocol.codec.decode`` checks the fields as it unpacks them and
+    then calls ``check``."""
+
+    __slots__ = ()
+
+    def __post_init__(self) -> None:
+        self.check(validate(self))
+
+    def check(self, dims: dict[str, int]) -> None:
+        """Rules across fields, beyond each field's spec (``dims``: the dimensions the
+        fields bound); raises ``ProtocolError``. None by default."""
 
 
 def field_specs(cls: type) -> dict[str, ArraySpec | ScalarSpec]:
