@@ -17,6 +17,7 @@ import numpy as np
 from agents.consensus import align_labels
 from agents.particles import EMPTY, ParticleSet
 from protocol import ConsensusCompact, ConsensusMsg, ProtocolError
+from protocol.messages import unchecked
 
 COUNT_CAP = 255  # existence counts travel as one byte; beyond this they mean "confirmed"
 # A landmark counts as changed when its mean moved more than this (m), or a covariance
@@ -194,8 +195,8 @@ class CompactCodec:
         lm = encode(ps, prior, self.compiled)
         acks = [(j, t, it) for j, store in sorted(self._held.items()) for t, it in store]
         a = np.array(acks, dtype=np.int32).reshape(-1, 3)
-        msg = ConsensusCompact(
-            run=base.run, sender=base.sender, t=base.t, iteration=base.iteration,
+        msg = unchecked(  # its receivers validate it
+            ConsensusCompact, run=base.run, sender=base.sender, t=base.t, iteration=base.iteration,
             frame=base.frame, degree=base.degree, change=base.change,
             base_t=key[0] if key else -1, base_iteration=key[1] if key else -1,
             log_w=base.log_w, poses=base.poses, **_fields(lm), det_ids=base.det_ids,

@@ -140,8 +140,9 @@ def missing(labels: np.ndarray, means: np.ndarray, covs: np.ndarray, width: int,
             their_labels: np.ndarray, their_counts: np.ndarray, their_means: np.ndarray,
             their_covs: np.ndarray, pair: np.ndarray, align: np.ndarray, min_count: int,
             gate: float) -> np.ndarray:
-    """``agents.consensus.add_missing_landmarks`` for one neighbour: the (particle, slot
-    of its paired neighbour particle) of each landmark that particle holds, confirmed at
+    """``agents.consensus._missing`` (the search of ``add_missing_landmarks``),
+    compiled: the (particle, slot of its paired neighbour particle) of each landmark
+    that particle holds, confirmed at
     least ``min_count`` times, that ours lacks and that lies, if ``gate`` >= 0, beyond
     that Mahalanobis distance of every landmark ours holds; in row-major order.
 

@@ -43,7 +43,7 @@ LANDMARKS = 100  # per particle, in the consensus benchmarks
 # Scaling: the paper scenario and its tiled copies (world.tiles), as separate teams (each
 # robot's work that of the paper world: what the runtime adds) and as one team.
 TEAMS = {4: "paper", 8: "teams8", 16: "teams16", 32: "teams32"}
-ONE_TEAM = {4: "paper", 8: "tiles8", 16: "tiles16", 32: "tiles32"}
+ONE_TEAM = {8: "tiles8", 16: "tiles16", 32: "tiles32"}  # its 4-robot point is TEAMS'
 
 
 def stats(values: list[float]) -> dict[str, float]:
@@ -413,7 +413,7 @@ def run_bench(quick: bool) -> dict[str, Any]:
     teams = scaling(TEAMS, steps, repeats)
     print("the same, one team (tiles*)", flush=True)
     one = {"4": teams["4"],  # the paper scenario is the 4-robot point of both
-           **scaling({k: v for k, v in ONE_TEAM.items() if k != 4}, steps, repeats)}
+           **scaling(ONE_TEAM, steps, repeats)}
     for key, detail in (("scaling", teams), ("scaling_one_team", one)):
         result[f"{key}_detail"] = detail
         result[key] = {k: v["wall_s_per_timestep"]["median"] for k, v in detail.items()}

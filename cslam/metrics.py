@@ -97,7 +97,8 @@ def match_landmarks(est: np.ndarray, truth: np.ndarray,
         return _NO_MATCH, _NO_MATCH
     # Only true landmarks in the estimates' bounding box (grown by the gate) can match:
     # a robot's map covers a part of a large world.
-    lo, hi = est[finite].min(axis=0) - gate, est[finite].max(axis=0) + gate
+    kept = est[finite]
+    lo, hi = kept.min(axis=0) - gate, kept.max(axis=0) + gate
     near = np.flatnonzero(((truth >= lo) & (truth <= hi)).all(axis=1))
     d = cdist(est, truth[near])  # (M, L')
     ok = d <= gate  # NaN distances are never within the gate

@@ -12,8 +12,7 @@ types, shapes or dtypes, non-finite numbers.
 
 from __future__ import annotations
 
-from dataclasses import MISSING, dataclass, fields
-from functools import cache
+from dataclasses import dataclass, fields
 from typing import Any
 
 import msgpack
@@ -22,13 +21,16 @@ import numpy as np
 from protocol.errors import ProtocolError
 from protocol.messages import MESSAGE_TYPES, Message
 from protocol.schema import (
+    REQUIRED,
     SCHEMA_VERSION,
     WIRE_DTYPES,
     ArraySpec,
-    ScalarSpec,
+    assemble,
     check_finite,
     check_scalar,
     check_shape,
+    layout,
+    names,
 )
 
 MAX_PAYLOAD_BYTES = 64 << 20
@@ -59,10 +61,9 @@ def _unpack_array(name: str, raw: Any, spec: ArraySpec, dims: dict[str, int]) ->
     if not (raw.__class__ is list and len(raw) == 3):
         raise ProtocolError(f"field {name!r}: expected [dtype, shape, bytes]")
     dtype, shape, data = raw
-    if dtype.__class__ is not str or dtype not in spec.dtypes:
-        if dtype.__class__ is not str or dtype not in WIRE_DTYPES:
-            raise ProtocolError(f"field {name!r}: dtype {dtype!r} not allowed")
-        raise ProtocolError(f"field {name!r}: dtype {dtype} not in {spec.dtypes}")
+    if dtype.__class__ is not str or dtype not in spec.dtypes:  # spec dtypes are wire dtypes
+        raise ProtocolError(f"field {name!r}: dtype {dtype!r} not allowed here "
+                            f"(expected one of {spec.dtypes})")
     if shape.__class__ is not list or len(shape) > 8:
         raise ProtocolError(f"field {name!r}: bad shape {shape!r}")
     count = 1
@@ -83,19 +84,6 @@ def _unpack_array(name: str, raw: Any, spec: ArraySpec, dims: dict[str, int]) ->
         raise ProtocolError(f"field {name!r}: booleans must be 0 or 1")
     check_finite(name, arr, spec)
     return arr
-
-
-_ABSENT = object()
-
-
-@cache
-def _layout(cls: type) -> tuple[tuple[str, ArraySpec | ScalarSpec, Any], ...]:
-    """Each field of a message class: its name, its spec and its default (``_ABSENT``
-    if it is required)."""
-    return tuple((f.name, f.metadata["spec"],
-                  f.default if f.default is not MISSING
-                  else f.default_factory() if f.default_factory is not MISSING else _ABSENT)
-                 for f in fields(cls))
 
 
 def decode(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD_BYTES,
@@ -126,35 +114,29 @@ def decode(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD
         raise ProtocolError(f"unknown message kind {kind!r}")
     if expect is not None and cls is not expect:
         raise ProtocolError(f"unexpected message kind {kind!r}")
-    layout = _layout(cls)
-    if len(body) > len(layout) or not body.keys() <= _names(cls):
-        extra = body.keys() - _names(cls)
+    if not body.keys() <= names(cls):
+        extra = body.keys() - names(cls)
         raise ProtocolError(f"unknown field {sorted(map(str, extra))[0]!r} in {kind}")
-    msg = object.__new__(cls)
     dims: dict[str, int] = {}
+    values: dict[str, Any] = {}
     try:
-        for name, spec, default in layout:
-            raw = body.get(name, _ABSENT)
-            if raw is _ABSENT:
-                if default is _ABSENT:
+        for name, spec, default in layout(cls):
+            raw = body.get(name, REQUIRED)
+            if raw is REQUIRED:
+                if default is REQUIRED:
                     raise ProtocolError(f"missing field {name!r} in {kind}")
-                value = default
+                values[name] = default
             elif spec.__class__ is ArraySpec:
-                value = _unpack_array(name, raw, spec, dims)  # type: ignore[arg-type]
+                values[name] = _unpack_array(name, raw, spec, dims)  # type: ignore[arg-type]
             else:
-                value = check_scalar(name, raw, spec)  # type: ignore[arg-type]
-            object.__setattr__(msg, name, value)
+                values[name] = check_scalar(name, raw, spec)  # type: ignore[arg-type]
+        msg = assemble(cls, values)
         msg.check(dims)
     except ProtocolError:
         raise
     except Exception as err:  # validation of odd values must never escape as a crash
         raise ProtocolError(f"invalid {kind}: {type(err).__name__}") from None
     return msg
-
-
-@cache
-def _names(cls: type) -> frozenset[str]:
-    return frozenset(f.name for f in fields(cls))
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,6 +151,7 @@ class Header:
 
 
 _HEADER_FIELDS = ("kind", "sender", "t", "iteration")
+_HEADER_SET = frozenset(_HEADER_FIELDS)
 # The header fields come first in what ``encode`` writes: peek reads them from the
 # payload's first bytes, and from the whole payload only if they are not all there.
 _PEEK_PREFIX = 512
@@ -176,15 +159,21 @@ _PEEK_PREFIX = 512
 
 def _header_fields(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     """The header fields found in a msgpack map; raises msgpack.OutOfData if ``data``
-    ends before they are all read (or, where a kind lacks some, before the map ends)."""
+    ends before all those of the message's kind are read (all four, and the map's end,
+    for a kind not known)."""
     found: dict[str, Any] = {}
     unpacker = msgpack.Unpacker(raw=False, max_buffer_size=max(len(data), 1))
     unpacker.feed(data)
+    wanted = len(_HEADER_FIELDS)
     for _ in range(unpacker.read_map_header()):
         key = unpacker.unpack()
         if key in _HEADER_FIELDS:
             found[key] = unpacker.unpack()
-            if len(found) == len(_HEADER_FIELDS):
+            if key == "kind":  # a kind without t or iteration has all its header sooner
+                cls = MESSAGE_TYPES.get(found[key]) if isinstance(found[key], str) else None
+                if cls is not None:
+                    wanted = 1 + len(names(cls) & _HEADER_SET)
+            if len(found) == wanted:
                 break
         else:
             unpacker.skip()

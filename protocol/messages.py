@@ -12,15 +12,15 @@ import importlib
 import importlib.util
 import json
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from functools import cache
 from types import ModuleType
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import numpy as np
 
 from protocol.errors import ProtocolError
-from protocol.schema import Validated, array, scalar, strings
+from protocol.schema import M, Validated, array, assemble, names, scalar, strings
 
 WORLD_ID = 0
 METHODS = ("single", "no-consensus", "weight", "posterior")
@@ -57,27 +57,16 @@ def frame_origin(frame: int) -> tuple[int, int]:
     return frame % FRAME_STRIDE, frame // FRAME_STRIDE
 
 
-M = TypeVar("M")
-
-
-@cache
-def _field_names(cls: type) -> frozenset[str]:
-    return frozenset(f.name for f in fields(cls))
-
-
 def unchecked(cls: type[M], **values: Any) -> M:
     """A message of ``cls`` built without validation, for one a process makes of its
     own state to send: validation guards what comes in (``decode`` checks every
     message), so checking again what goes out would only double its cost. Every field
     must be given, scalars as plain Python values."""
-    if values.keys() != _field_names(cls):
-        missing = sorted(_field_names(cls) - values.keys())
-        extra = sorted(values.keys() - _field_names(cls))
+    if values.keys() != names(cls):
+        missing = sorted(names(cls) - values.keys())
+        extra = sorted(values.keys() - names(cls))
         raise TypeError(f"{cls.__name__}: fields missing {missing}, unknown {extra}")
-    msg = object.__new__(cls)
-    for name, value in values.items():
-        object.__setattr__(msg, name, value)
-    return msg
+    return assemble(cls, values)
 
 
 # What landmarks_problem finds, by the codes of protocol.check_kernels.

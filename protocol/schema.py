@@ -11,14 +11,17 @@ fields of one message.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
-from typing import Any
+from dataclasses import MISSING, dataclass, field, fields
+from functools import cache
+from typing import Any, TypeVar
 
 import numpy as np
 
 from protocol.errors import ProtocolError
 
 SCHEMA_VERSION = 1
+
+M = TypeVar("M")
 
 # dtype strings allowed on the wire: little-endian, fixed width, no objects.
 WIRE_DTYPES = frozenset({"<f8", "<f4", "<i8", "<i4", "<i2", "|i1", "|u1", "|b1"})
@@ -136,14 +139,30 @@ def _check_array(name: str, value: Any, spec: ArraySpec, dims: dict[str, int]) -
     return value
 
 
-_FIELDS: dict[type, tuple[tuple[str, ArraySpec | ScalarSpec], ...]] = {}
+REQUIRED = object()  # the default of a field that has none
 
 
-def _specs(cls: type) -> tuple[tuple[str, ArraySpec | ScalarSpec], ...]:
-    found = _FIELDS.get(cls)
-    if found is None:
-        found = _FIELDS[cls] = tuple((f.name, f.metadata["spec"]) for f in fields(cls))
-    return found
+@cache
+def layout(cls: type) -> tuple[tuple[str, ArraySpec | ScalarSpec, Any], ...]:
+    """Each field of a message class, in order: its name, its spec and its default
+    (``REQUIRED`` if it has none)."""
+    return tuple((f.name, f.metadata["spec"],
+                  REQUIRED if f.default is MISSING else f.default) for f in fields(cls))
+
+
+@cache
+def names(cls: type) -> frozenset[str]:
+    """The field names of a message class."""
+    return frozenset(name for name, _, _ in layout(cls))
+
+
+def assemble(cls: type[M], values: dict[str, Any]) -> M:
+    """A message of ``cls`` with these field values (every field), set as they are:
+    no validation and no ``check``."""
+    msg = object.__new__(cls)
+    for name, value in values.items():
+        object.__setattr__(msg, name, value)
+    return msg
 
 
 def validate(msg: Any) -> dict[str, int]:
@@ -153,7 +172,7 @@ def validate(msg: Any) -> dict[str, int]:
     ``ProtocolError`` naming the first bad field.
     """
     dims: dict[str, int] = {}
-    for name, spec in _specs(type(msg)):
+    for name, spec, _ in layout(type(msg)):
         value = getattr(msg, name)
         if isinstance(spec, ArraySpec):
             _check_array(name, value, spec, dims)
@@ -179,7 +198,3 @@ class Validated:
         """Rules across fields, beyond each field's spec (``dims``: the dimensions the
         fields bound); raises ``ProtocolError``. None by default."""
 
-
-def field_specs(cls: type) -> dict[str, ArraySpec | ScalarSpec]:
-    """The spec of every field of a message class, by field name."""
-    return {f.name: f.metadata["spec"] for f in fields(cls)}

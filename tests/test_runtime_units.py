@@ -26,7 +26,7 @@ from protocol.keys import (
     world_key,
 )
 from protocol.session import SessionError, _get, build_config
-from tests.factories import consensus_msg, random_particles, sensor_data
+from tests.factories import consensus_msg, random_particles, report_msg, sensor_data
 
 # --- keys ------------------------------------------------------------------------------
 
@@ -114,6 +114,13 @@ def test_peek_finds_header_fields_beyond_the_first_bytes() -> None:
     assert peek(msgpack.packb(body, use_bin_type=True)) == Header("consensus", 4, 9, 7)
     with pytest.raises(ProtocolError):  # cut inside the fields
         peek(msgpack.packb(body, use_bin_type=True)[:3000])
+
+
+def test_peek_of_a_kind_without_iteration_stops_at_its_own_header() -> None:
+    # A report has no iteration: its header is complete once kind, sender and t are
+    # read, so the bytes after them (its map) need not be there.
+    payload = encode(report_msg(sender=3, t=12))
+    assert peek(payload[:200]) == Header("report", 3, 12, 0)
 
 
 # --- accounting ------------------------------------------------------------------------

@@ -310,7 +310,7 @@ class WorldProcess:
             msg: Control = decode_incoming(req, Control, self.run_id)
             robots = msg.robots.tolist()
             if self._over:
-                req.refuse(f"run {self.run_id} is ending (its final timestep is out)")
+                req.refuse(f"run {self.run_id} is ending (its final timestep is computed)")
                 return
             drop = msg.action == "drop"
             found = self.world.set_drop(robots[0], robots[1] if len(robots) == 2 else None,
