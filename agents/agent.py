@@ -513,10 +513,7 @@ class Agent:
         the frame is adopted when that evidence is ready, or at once when the frame table
         already links the two frames (communication type 3)."""
         best: tuple[int, tuple[np.ndarray, np.ndarray], ConsensusMsg] | None = None
-        if all(m.frame >= self.frame for m in msgs):
-            return False  # the usual case once merged: nothing to compute
-        my_w = self.ps.weights()
-        my_pose, my_cov = mean_pose(self.ps.poses, my_w), pose_covariance(self.ps.poses, my_w)
+        mine_now: tuple[np.ndarray, np.ndarray] | None = None  # own pose and spread, if needed
         for m in msgs:
             if m.frame >= self.frame or (best is not None and m.frame >= best[0]):
                 continue
@@ -529,6 +526,11 @@ class Agent:
                 estimate = (known, TABLE_COV)
             elif (mine is not None or theirs is not None) and m.sender not in step.detected:
                 step.detected.add(m.sender)
+                if mine_now is None:
+                    my_w = self.ps.weights()
+                    mine_now = (mean_pose(self.ps.poses, my_w),
+                                pose_covariance(self.ps.poses, my_w))
+                my_pose, my_cov = mine_now
                 w = np.exp(m.log_w - m.log_w.max())
                 w /= w.sum()
                 their_pose, their_cov = mean_pose(m.poses, w), pose_covariance(m.poses, w)

@@ -16,9 +16,9 @@ from types import ModuleType
 
 import numpy as np
 
-from protocol.messages import landmarks_problem
+from protocol.messages import COMPILED_CHECK, landmarks_problem
 
-AVAILABLE = importlib.util.find_spec("numba") is not None
+AVAILABLE = COMPILED_CHECK  # numba is installed
 
 
 @cache
