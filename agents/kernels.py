@@ -10,7 +10,6 @@ functions.
 from __future__ import annotations
 
 import importlib
-import importlib.util
 from functools import cache
 from types import ModuleType
 
