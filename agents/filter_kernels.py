@@ -14,6 +14,8 @@ import math
 import numpy as np
 from numba import njit
 
+from agents.kernel_linalg import inv_sym2
+
 
 @njit(cache=True)
 def _wrap(a: float) -> float:
@@ -98,8 +100,7 @@ def update_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
             s00 = u0 * a + u1 * b + r00
             s01 = u0 * c_ + u1 * d + r01
             s11 = w0 * c_ + w1 * d + r11
-            det = s00 * s11 - s01 * s01
-            i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+            i00, i01, i11, det = inv_sym2(s00, s01, s11)
             nu_r = obs[j, 0] - r
             nu_b = _wrap(obs[j, 1] - _wrap(math.atan2(dy, dx) - pth))
             # K = Sigma H^T S^-1; Sigma H^T = (H Sigma)^T
@@ -180,13 +181,12 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
             s00 = u0 * a + u1 * b + r00
             s01 = u0 * c_ + u1 * d + r01
             s11 = w0 * c_ + w1 * d + r11
-            det = s00 * s11 - s01 * s01
+            i00, i01, i11, det = inv_sym2(s00, s01, s11)
             log_det = math.log(det)
             for j in range(z_count):
                 nu_r = obs[j, 0] - r
                 nu_b = _wrap_mod(obs[j, 1] - bearing)
-                d2 = ((s11 / det) * nu_r * nu_r - (2 * s01 / det) * nu_r * nu_b
-                      + (s00 / det) * nu_b * nu_b)
+                d2 = i00 * nu_r * nu_r + 2.0 * i01 * nu_r * nu_b + i11 * nu_b * nu_b
                 if d2 < min_d2[i, j]:
                     min_d2[i, j] = d2
                 if d2 < gate_new:

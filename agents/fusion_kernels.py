@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from agents.kernel_linalg import inv_sym2
+
 
 @njit(cache=True)
 def information(means: np.ndarray, covs: np.ndarray, labels: np.ndarray,
@@ -26,8 +28,7 @@ def information(means: np.ndarray, covs: np.ndarray, labels: np.ndarray,
             if labels[i, s] < 0:
                 continue
             a, b, d = covs[i, s, 0, 0], covs[i, s, 0, 1], covs[i, s, 1, 1]
-            det = a * d - b * b
-            yxx, yxy, yyy = d / det, -b / det, a / det
+            yxx, yxy, yyy, _ = inv_sym2(a, b, d)
             mx, my = means[i, s, 0], means[i, s, 1]
             out[i, s, 0], out[i, s, 1], out[i, s, 2] = yxx, yxy, yyy
             out[i, s, 3] = yxx * mx + yxy * my
@@ -52,8 +53,7 @@ def fuse_add(acc: np.ndarray, own: np.ndarray, labels: np.ndarray, means: np.nda
             if c < 0 or labels[i, s] < 0:
                 continue
             a, b, d = covs[j, c, 0, 0], covs[j, c, 0, 1], covs[j, c, 1, 1]
-            det = a * d - b * b
-            yxx, yxy, yyy = d / det, -b / det, a / det
+            yxx, yxy, yyy, _ = inv_sym2(a, b, d)
             mx, my = means[j, c, 0], means[j, c, 1]
             acc[i, s, 0] += weight * (yxx - own[i, s, 0])
             acc[i, s, 1] += weight * (yxy - own[i, s, 1])
@@ -75,8 +75,7 @@ def fuse_finish(acc: np.ndarray, means: np.ndarray, covs: np.ndarray,
                 continue
             yxx, yxy, yyy, yx, yy = (acc[i, s, 0], acc[i, s, 1], acc[i, s, 2],
                                      acc[i, s, 3], acc[i, s, 4])
-            det = yxx * yyy - yxy * yxy
-            sxx, sxy, syy = yyy / det, -yxy / det, yxx / det
+            sxx, sxy, syy, _ = inv_sym2(yxx, yxy, yyy)
             means[i, s, 0] = sxx * yx + sxy * yy
             means[i, s, 1] = sxy * yx + syy * yy
             covs[i, s, 0, 0], covs[i, s, 1, 1] = sxx, syy
