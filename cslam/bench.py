@@ -15,10 +15,19 @@ from pathlib import Path
 from typing import Any
 
 
+def _spread(ax: Any, xs: list[int], series: list[dict[str, float]], **style: Any) -> None:
+    """Medians with bars from min to max."""
+    med = [s["median"] for s in series]
+    err = [[m - s["min"] for m, s in zip(med, series, strict=True)],
+           [s["max"] - m for m, s in zip(med, series, strict=True)]]
+    ax.errorbar(xs, med, yerr=err, capsize=3, **style)
+
+
 def scaling_figure(result: dict[str, Any], path: Path) -> Path:
     """Wall seconds per timestep and real-time factor against the robot count, for
     separate teams (``scaling_detail``) and, if measured, one team
-    (``scaling_one_team_detail``)."""
+    (``scaling_one_team_detail``) and separate runs at once (``scaling_apart_detail``,
+    wall seconds only)."""
     from cslam.plots import new_figure, save
 
     fig, axes = new_figure(1, 2, width=9.0, row_height=3.2)
@@ -28,16 +37,18 @@ def scaling_figure(result: dict[str, Any], path: Path) -> Path:
         curves.append(("one team", result["scaling_one_team_detail"]))
     for label, detail in curves:
         for ax, key in ((axes[0, 0], "wall_s_per_timestep"), (axes[0, 1], "realtime_factor")):
-            series = [detail[str(k)][key] for k in robots]
-            med = [s["median"] for s in series]
-            err = [[m - s["min"] for m, s in zip(med, series, strict=True)],
-                   [s["max"] - m for m, s in zip(med, series, strict=True)]]
-            ax.errorbar(robots, med, yerr=err, marker="o", capsize=3, label=label)
+            _spread(ax, robots, [detail[str(k)][key] for k in robots], marker="o",
+                    label=label)
     for ax, label in ((axes[0, 0], "wall s per timestep"), (axes[0, 1], "real-time factor")):
         ax.set_xlabel("robots")
         ax.set_ylabel(label)
         ax.set_xticks(robots)
         ax.grid(alpha=0.3)
+    apart = result.get("scaling_apart_detail", {})
+    if apart:  # separate runs at once: only the wall time per timestep of each
+        ks = sorted(int(k) for k in apart)
+        _spread(axes[0, 0], ks, [apart[str(k)] for k in ks], marker="s", linestyle=":",
+                label="separate 4-robot runs at once")
     first = result["scaling_detail"][str(robots[0])]["wall_s_per_timestep"]["median"]
     axes[0, 0].plot(robots, [first * k / robots[0] for k in robots], "--", color="grey",
                     label="linear from 4")

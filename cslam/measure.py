@@ -10,8 +10,10 @@ processes over Zenoh), ``bytes_per_iteration`` (one particle set, full and compa
 ``compact_bytes_ratio`` (bytes per timestep, compact over full, default scenario),
 ``realtime_factor`` (default `cslam run`), ``scaling`` (robots -> wall seconds per
 timestep of `cslam run`, lock-step, separate teams of 4: each robot's work that of the
-paper world) and ``scaling_one_team`` (the same, one team: maps and neighbourhoods grow
-with the world).
+paper world), ``scaling_one_team`` (the same, one team: maps and neighbourhoods grow
+with the world) and ``scaling_apart`` (robots -> wall seconds per timestep of each of
+robots / 4 separate runs of the paper scenario at once: the same work as ``scaling``
+without one shared run, so what sharing the machine costs).
 """
 
 from __future__ import annotations
@@ -308,15 +310,47 @@ def compact_bytes_ratio(steps: int | None, seed: int = 1) -> dict[str, float]:
     return out
 
 
+def _start_run(args: list[str], out: Path) -> subprocess.Popen[bytes]:
+    return subprocess.Popen([sys.executable, "-m", "cslam", "run", "--quiet",
+                             "--no-dashboard", f"--out={out}", *args],
+                            stdout=subprocess.DEVNULL)
+
+
+def _finished(proc: subprocess.Popen[bytes], out: Path) -> dict:
+    """The summary of a run started by ``_start_run``, once it has ended well."""
+    if proc.wait() != 0:
+        raise subprocess.CalledProcessError(proc.returncode, proc.args)
+    return json.loads((out / "summary.json").read_text())
+
+
 def timed_run(args: list[str]) -> tuple[float, dict]:
     """Wall seconds of a `cslam run` and its summary."""
     with tempfile.TemporaryDirectory() as work:
         started = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "cslam", "run", "--quiet", "--no-dashboard",
-                        f"--out={Path(work) / 'r'}", *args], check=True,
-                       stdout=subprocess.DEVNULL)
-        wall = time.perf_counter() - started
-        return wall, json.loads((Path(work) / "r" / "summary.json").read_text())
+        summary = _finished(_start_run(args, Path(work) / "r"), Path(work) / "r")
+        return time.perf_counter() - started, summary
+
+
+def simultaneous(runs: int, scenario: str, steps: int, repeats: int) -> dict[str, float]:
+    """Wall seconds per timestep of ``runs`` separate `cslam run`s of ``scenario``,
+    started at once (median, min and max over runs and repeats, each from its first
+    timestep to its last): the work of as many teams in one run, without a shared mesh,
+    world or recorder, so what sharing the machine alone costs."""
+    per_step = []
+    for _ in range(repeats):
+        with tempfile.TemporaryDirectory() as work:
+            outs = [Path(work) / f"r{i}" for i in range(runs)]
+            procs = [_start_run([f"--scenario={scenario}", f"--steps={steps}"], out)
+                     for out in outs]
+            try:
+                summaries = [_finished(proc, out) for proc, out in zip(procs, outs,
+                                                                       strict=True)]
+            finally:
+                for proc in procs:
+                    proc.kill()
+                    proc.wait()
+        per_step += [s["totals"]["wall_s"] / s["totals"]["steps"] for s in summaries]
+    return stats(per_step)
 
 
 def scaling(scenarios: dict[int, str], steps: int, repeats: int) -> dict[str, Any]:
@@ -417,6 +451,16 @@ def run_bench(quick: bool) -> dict[str, Any]:
     for key, detail in (("scaling", teams), ("scaling_one_team", one)):
         result[f"{key}_detail"] = detail
         result[key] = {k: v["wall_s_per_timestep"]["median"] for k, v in detail.items()}
+    print("separate 4-robot runs (paper) at once, as many as teams: wall s per timestep "
+          "of each", flush=True)
+    apart: dict[str, Any] = {}
+    for k in TEAMS:
+        if k > 4:
+            apart[str(k)] = simultaneous(k // 4, TEAMS[4], steps, repeats)
+            print(f"  {k // 4} runs ({k:2d} robots): {shown(apart[str(k)], ' s', 3)}",
+                  flush=True)
+    result["scaling_apart_detail"] = apart
+    result["scaling_apart"] = {k: v["median"] for k, v in apart.items()}
     return result
 
 

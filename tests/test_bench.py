@@ -5,7 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from cslam.bench import scaling_figure
-from cslam.measure import bytes_per_iteration, consensus_local_ms, zenoh_iteration_ms
+from cslam.measure import (
+    bytes_per_iteration,
+    consensus_local_ms,
+    simultaneous,
+    zenoh_iteration_ms,
+)
 
 
 def test_compact_particle_sets_are_smaller_and_deltas_smaller_still() -> None:
@@ -18,8 +23,10 @@ def test_scaling_figure_is_a_png(tmp_path: Path) -> None:
     spread = {"median": 1.0, "min": 0.9, "max": 1.1}
     detail = {str(k): {"wall_s_per_timestep": spread, "realtime_factor": spread}
               for k in (4, 8)}
+    apart = {"8": spread}
     for result in ({"scaling_detail": detail},
-                   {"scaling_detail": detail, "scaling_one_team_detail": detail}):
+                   {"scaling_detail": detail, "scaling_one_team_detail": detail,
+                    "scaling_apart_detail": apart}):
         path = scaling_figure(result, tmp_path / "s.png")
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         path.unlink()
@@ -34,3 +41,8 @@ def test_the_local_consensus_iteration_times_real_iterations() -> None:
     # Robots that stopped iterating would be timed at nothing: the measure says so.
     for method in ("posterior", "weight"):
         assert consensus_local_ms(25, method, 2, rounds=4) > 0.05
+
+
+def test_separate_runs_at_once_are_each_timed() -> None:
+    s = simultaneous(2, "paper", steps=5, repeats=1)
+    assert 0.0 < s["min"] <= s["median"] <= s["max"] < 10.0
