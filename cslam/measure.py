@@ -326,8 +326,9 @@ def _finished(proc: subprocess.Popen[bytes], out: Path) -> dict:
 def timed_run(args: list[str]) -> tuple[float, dict]:
     """Wall seconds of a `cslam run` and its summary."""
     with tempfile.TemporaryDirectory() as work:
+        out = Path(work) / "r"
         started = time.perf_counter()
-        summary = _finished(_start_run(args, Path(work) / "r"), Path(work) / "r")
+        summary = _finished(_start_run(args, out), out)
         return time.perf_counter() - started, summary
 
 
@@ -343,12 +344,11 @@ def simultaneous(runs: int, scenario: str, steps: int, repeats: int) -> dict[str
             procs = [_start_run([f"--scenario={scenario}", f"--steps={steps}"], out)
                      for out in outs]
             try:
-                summaries = [_finished(proc, out) for proc, out in zip(procs, outs,
-                                                                       strict=True)]
-            finally:
-                for proc in procs:
-                    proc.kill()
-                    proc.wait()
+                summaries = [_finished(p, out) for p, out in zip(procs, outs, strict=True)]
+            finally:  # on a failed run, the others are not left running
+                for p in procs:
+                    p.kill()
+                    p.wait()
         per_step += [s["totals"]["wall_s"] / s["totals"]["steps"] for s in summaries]
     return stats(per_step)
 

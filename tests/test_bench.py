@@ -43,6 +43,7 @@ def test_the_local_consensus_iteration_times_real_iterations() -> None:
         assert consensus_local_ms(25, method, 2, rounds=4) > 0.05
 
 
-def test_separate_runs_at_once_are_each_timed() -> None:
-    s = simultaneous(2, "paper", steps=5, repeats=1)
-    assert 0.0 < s["min"] <= s["median"] <= s["max"] < 10.0
+def test_separate_runs_at_once_are_timed_per_timestep() -> None:
+    # A timestep of two paper runs at once takes some 0.015 s here, 20 of them 0.3 s.
+    s = simultaneous(2, "paper", steps=20, repeats=1)
+    assert 0.0 < s["min"] <= s["median"] <= s["max"] < 0.1
