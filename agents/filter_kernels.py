@@ -4,7 +4,10 @@ against every candidate landmark. Plain loops, which numpy cannot run fast at a 
 dozen landmarks per particle; the numpy functions of ``agents.fastslam`` are the
 reference that tests compare these with. Import through ``agents.kernels.slam``:
 this module imports numba. Everything is at module level, so numba's cache holds it
-(functions made inside a function would be compiled again in every process).
+(functions made inside a function would be compiled again in every process), and in
+this file: numba's cache does not see a change to a function of another file that a
+cached kernel calls, so the kernels would go stale (the 2 x 2 inverse is written out
+where it is needed for that reason).
 """
 
 from __future__ import annotations
@@ -13,8 +16,6 @@ import math
 
 import numpy as np
 from numba import njit
-
-from agents.kernel_linalg import inv_sym2
 
 
 @njit(cache=True)
@@ -100,7 +101,8 @@ def update_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
             s00 = u0 * a + u1 * b + r00
             s01 = u0 * c_ + u1 * d + r01
             s11 = w0 * c_ + w1 * d + r11
-            i00, i01, i11, det = inv_sym2(s00, s01, s11)
+            det = s00 * s11 - s01 * s01
+            i00, i01, i11 = s11 / det, -s01 / det, s00 / det
             nu_r = obs[j, 0] - r
             nu_b = _wrap(obs[j, 1] - _wrap(math.atan2(dy, dx) - pth))
             # K = Sigma H^T S^-1; Sigma H^T = (H Sigma)^T
@@ -181,7 +183,8 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
             s00 = u0 * a + u1 * b + r00
             s01 = u0 * c_ + u1 * d + r01
             s11 = w0 * c_ + w1 * d + r11
-            i00, i01, i11, det = inv_sym2(s00, s01, s11)
+            det = s00 * s11 - s01 * s01
+            i00, i01, i11 = s11 / det, -s01 / det, s00 / det
             log_det = math.log(det)
             for j in range(z_count):
                 nu_r = obs[j, 0] - r

@@ -3,15 +3,14 @@ form and the state change, as loops over particles and slots. At a few dozen lan
 per particle numpy spends most of its time between operations; these do the same
 arithmetic in one pass. ``agents.consensus`` keeps the numpy functions as the
 reference that tests compare these with. Import through ``agents.kernels.fusion``:
-this module imports numba.
+this module imports numba. Its kernels call nothing of another file (as
+``agents.filter_kernels`` says why).
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
-
-from agents.kernel_linalg import inv_sym2
 
 
 @njit(cache=True)
@@ -28,7 +27,8 @@ def information(means: np.ndarray, covs: np.ndarray, labels: np.ndarray,
             if labels[i, s] < 0:
                 continue
             a, b, d = covs[i, s, 0, 0], covs[i, s, 0, 1], covs[i, s, 1, 1]
-            yxx, yxy, yyy, _ = inv_sym2(a, b, d)
+            det = a * d - b * b
+            yxx, yxy, yyy = d / det, -b / det, a / det
             mx, my = means[i, s, 0], means[i, s, 1]
             out[i, s, 0], out[i, s, 1], out[i, s, 2] = yxx, yxy, yyy
             out[i, s, 3] = yxx * mx + yxy * my
@@ -53,7 +53,8 @@ def fuse_add(acc: np.ndarray, own: np.ndarray, labels: np.ndarray, means: np.nda
             if c < 0 or labels[i, s] < 0:
                 continue
             a, b, d = covs[j, c, 0, 0], covs[j, c, 0, 1], covs[j, c, 1, 1]
-            yxx, yxy, yyy, _ = inv_sym2(a, b, d)
+            det = a * d - b * b
+            yxx, yxy, yyy = d / det, -b / det, a / det
             mx, my = means[j, c, 0], means[j, c, 1]
             acc[i, s, 0] += weight * (yxx - own[i, s, 0])
             acc[i, s, 1] += weight * (yxy - own[i, s, 1])
@@ -75,7 +76,8 @@ def fuse_finish(acc: np.ndarray, means: np.ndarray, covs: np.ndarray,
                 continue
             yxx, yxy, yyy, yx, yy = (acc[i, s, 0], acc[i, s, 1], acc[i, s, 2],
                                      acc[i, s, 3], acc[i, s, 4])
-            sxx, sxy, syy, _ = inv_sym2(yxx, yxy, yyy)
+            det = yxx * yyy - yxy * yxy
+            sxx, sxy, syy = yyy / det, -yxy / det, yxx / det
             means[i, s, 0] = sxx * yx + sxy * yy
             means[i, s, 1] = sxy * yx + syy * yy
             covs[i, s, 0, 0], covs[i, s, 1, 1] = sxx, syy
