@@ -18,12 +18,12 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from protocol.decoders import NP_DTYPES, fast_decoder
 from protocol.errors import ProtocolError
 from protocol.messages import MESSAGE_TYPES, Message
 from protocol.schema import (
     REQUIRED,
     SCHEMA_VERSION,
-    WIRE_DTYPES,
     ArraySpec,
     assemble,
     check_finite,
@@ -34,7 +34,7 @@ from protocol.schema import (
 )
 
 MAX_PAYLOAD_BYTES = 64 << 20
-_MAX_ELEMENTS = 1 << 28
+MAX_ELEMENTS = 1 << 28
 
 
 def _pack_array(a: np.ndarray) -> list[Any]:
@@ -52,9 +52,6 @@ def encode(msg: Message) -> bytes:
     return msgpack.packb(body, use_bin_type=True)
 
 
-_NP_DTYPES = {d: np.dtype(d) for d in WIRE_DTYPES}
-
-
 def _unpack_array(name: str, raw: Any, spec: ArraySpec, dims: dict[str, int]) -> np.ndarray:
     """The array of field ``name`` from its wire form, checked against ``spec`` before a
     byte is read (binding its named dimensions in ``dims``)."""
@@ -70,13 +67,15 @@ def _unpack_array(name: str, raw: Any, spec: ArraySpec, dims: dict[str, int]) ->
     for n in shape:
         if n.__class__ is not int or n < 0:  # bool is not int here
             raise ProtocolError(f"field {name!r}: bad shape {shape!r}")
-        count *= n
-        if count > _MAX_ELEMENTS:
+        if n > MAX_ELEMENTS:
             raise ProtocolError(f"field {name!r}: array too large")
+        count *= n
+    if count > MAX_ELEMENTS:
+        raise ProtocolError(f"field {name!r}: array too large")
     check_shape(name, shape, spec, dims)
     if data.__class__ is not bytes:
         raise ProtocolError(f"field {name!r}: data is not bytes")
-    dt = _NP_DTYPES[dtype]
+    dt = NP_DTYPES[dtype]
     if len(data) != count * dt.itemsize:
         raise ProtocolError(f"field {name!r}: {len(data)} bytes for shape {shape} of {dtype}")
     arr = np.frombuffer(data, dtype=dt).reshape(shape)
@@ -117,25 +116,36 @@ def decode(payload: bytes | bytearray | memoryview, max_bytes: int = MAX_PAYLOAD
     if not body.keys() <= names(cls):
         extra = body.keys() - names(cls)
         raise ProtocolError(f"unknown field {sorted(map(str, extra))[0]!r} in {kind}")
-    dims: dict[str, int] = {}
-    values: dict[str, Any] = {}
     try:
-        for name, spec, default in layout(cls):
-            raw = body.get(name, REQUIRED)
-            if raw is REQUIRED:
-                if default is REQUIRED:
-                    raise ProtocolError(f"missing field {name!r} in {kind}")
-                values[name] = default
-            elif spec.__class__ is ArraySpec:
-                values[name] = _unpack_array(name, raw, spec, dims)  # type: ignore[arg-type]
-            else:
-                values[name] = check_scalar(name, raw, spec)  # type: ignore[arg-type]
-        msg = assemble(cls, values)
-        msg.check(dims)
+        if max_bytes <= MAX_ELEMENTS:  # the fast decoder's condition (protocol.decoders)
+            msg = fast_decoder(cls, MAX_ELEMENTS)(body)
+            if msg is not None:
+                return msg
+        return decode_body(cls, body)
     except ProtocolError:
         raise
     except Exception as err:  # validation of odd values must never escape as a crash
         raise ProtocolError(f"invalid {kind}: {type(err).__name__}") from None
+
+
+def decode_body(cls: type, body: dict[str, Any]) -> Message:
+    """The reference check of an unpacked body (its keys known to be fields of ``cls``):
+    field by field through the specs, then ``check``; the message, or ``ProtocolError``
+    naming the first problem. ``decode`` comes here when its fast decoder says no."""
+    dims: dict[str, int] = {}
+    values: dict[str, Any] = {}
+    for name, spec, default in layout(cls):
+        raw = body.get(name, REQUIRED)
+        if raw is REQUIRED:
+            if default is REQUIRED:
+                raise ProtocolError(f"missing field {name!r} in {cls.KIND}")  # type: ignore[attr-defined]
+            values[name] = default
+        elif spec.__class__ is ArraySpec:
+            values[name] = _unpack_array(name, raw, spec, dims)  # type: ignore[arg-type]
+        else:
+            values[name] = check_scalar(name, raw, spec)  # type: ignore[arg-type]
+    msg = assemble(cls, values)
+    msg.check(dims)
     return msg
 
 
