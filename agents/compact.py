@@ -79,12 +79,17 @@ def encode(ps: ParticleSet, base: ParticleSet | None, compiled: bool = False) ->
         base_labels = base.labels[ancestry]
         align = align_labels(ps.labels, base_labels, compiled)  # our slot -> base row's
         slot = np.maximum(align, 0)
-        b_means, b_covs, b_counts = _wire_values(base)
-        b_means, b_covs = b_means[ancestry[:, None], slot], b_covs[ancestry[:, None], slot]
-        scale = np.maximum(np.abs(b_covs[..., 0]) + np.abs(b_covs[..., 2]), 1e-12)
-        moved = ((np.abs(means - b_means).max(axis=-1) > CHANGE_M)
-                 | (np.abs(covs - b_covs).max(axis=-1) > CHANGE_COV * scale)
-                 | (counts != b_counts[ancestry[:, None], slot]))
+        # Base row ancestry[i]'s slot slot[i, s], by flat index: np.take gathers rows of
+        # a 2-D array several times faster than indexing by two index arrays.
+        flat = ancestry[:, None] * base.capacity + slot
+        b_means, b_covs, b_counts = (np.take(v.reshape(-1, *v.shape[2:]), flat, axis=0)
+                                     for v in _wire_values(base))
+        limit = CHANGE_COV * np.maximum(np.abs(b_covs[..., 0]) + np.abs(b_covs[..., 2]), 1e-12)
+        dm, dc = np.abs(means - b_means), np.abs(covs - b_covs)
+        # Entry by entry: numpy reduces a last axis of two or three slowly.
+        moved = ((dm[..., 0] > CHANGE_M) | (dm[..., 1] > CHANGE_M) | (dc[..., 0] > limit)
+                 | (dc[..., 1] > limit) | (dc[..., 2] > limit)
+                 | (counts != b_counts))
         changed = occupied & ((align < 0) | moved)
         kept = np.zeros(base_labels.shape, dtype=bool)
         r, c = np.nonzero(occupied & (align >= 0))
@@ -232,13 +237,18 @@ class CompactCodec:
             raise ProtocolError(f"bad delta: {err}") from None
         self._keep(store, (msg.t, msg.iteration), ps)
         w = ps.width
-        return ConsensusMsg(
-            run=msg.run, sender=msg.sender, t=msg.t, iteration=msg.iteration, frame=msg.frame,
-            degree=msg.degree, change=msg.change, log_w=ps.log_w, poses=ps.poses,
+        # Every field has its spec's dtype and shape by construction from a decoded
+        # message and a held state; what the rebuild may still get wrong is the state
+        # itself (a float32 covariance no longer positive definite, say): ``check``.
+        full = unchecked(
+            ConsensusMsg, run=msg.run, sender=msg.sender, t=msg.t, iteration=msg.iteration,
+            frame=msg.frame, degree=msg.degree, change=msg.change, log_w=ps.log_w, poses=ps.poses,
             means=ps.means[:, :w], covs=ps.covs[:, :w], labels=ps.labels[:, :w],
             counts=ps.counts[:, :w], det_ids=msg.det_ids, det=msg.det,
             det_has_heading=msg.det_has_heading, frame_from=msg.frame_from,
             frame_to=msg.frame_to, frame_T=msg.frame_T)
+        full.check({"N": ps.n})
+        return full
 
 
 def _fields(lm: Landmarks) -> dict[str, np.ndarray]:

@@ -105,7 +105,7 @@ def _gather(arr: np.ndarray, view: NeighbourView, width: int) -> np.ndarray:
     n_theirs, c_theirs = arr.shape[:2]
     flat = arr.reshape((n_theirs * c_theirs, *arr.shape[2:]))
     idx = view.pair[:, None] * c_theirs + np.maximum(view.align[:, :width], 0)
-    return flat[idx]
+    return np.take(flat, idx, axis=0)  # several times faster than flat[idx]
 
 
 def _information(means: np.ndarray, covs: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -117,19 +117,29 @@ def state_change(log_w_a: np.ndarray, poses_a: np.ndarray, labels_a: np.ndarray,
 
 @njit(cache=True)
 def align_labels(labels: np.ndarray, other: np.ndarray) -> np.ndarray:
-    """``agents.consensus.align_labels``: per row, a binary search of each label
-    among the other row's sorted labels.  labels : (N, C);  other : (N, C')
-    ->  (N, C)
+    """``agents.consensus.align_labels``: per row, a label the other row holds in the
+    same slot is found there (the usual case between two states of one robot); any
+    other, by a binary search among the other row's sorted labels, sorted only when
+    one is needed.  labels : (N, C);  other : (N, C')  ->  (N, C)
     """
     n, c = labels.shape
+    c_other = other.shape[1]
     out = np.full((n, c), -1, dtype=np.intp)
     for i in range(n):
-        order = np.argsort(other[i])
-        keys = other[i][order]
+        order = np.empty(0, dtype=np.intp)
+        keys = np.empty(0, dtype=other.dtype)
+        searched = False
         for s in range(c):
             lab = labels[i, s]
             if lab < 0:
                 continue
+            if s < c_other and other[i, s] == lab:  # labels are unique within a row
+                out[i, s] = s
+                continue
+            if not searched:
+                order = np.argsort(other[i])
+                keys = other[i][order]
+                searched = True
             k = np.searchsorted(keys, lab)
             if k < keys.shape[0] and keys[k] == lab:
                 out[i, s] = order[k]

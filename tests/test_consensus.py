@@ -75,15 +75,22 @@ def test_rank_pairing_pairs_by_weight_order() -> None:
 
 
 @pytest.mark.parametrize("compiled", [False, True])
-def test_align_labels_matches_a_naive_search(compiled: bool) -> None:
+@pytest.mark.parametrize("similar", [False, True])
+def test_align_labels_matches_a_naive_search(compiled: bool, similar: bool) -> None:
+    """Random rows, and rows that mostly hold the same labels in the same slots (two
+    states of one robot), a few moved or replaced."""
     if compiled:
         pytest.importorskip("numba")
     rng = np.random.default_rng(7)
     a = rng.choice(np.r_[-1, np.arange(30)], (6, 12))
     b = rng.choice(np.r_[-1, np.arange(30)], (6, 9))
+    if similar:
+        b = a[:, :9].copy()
+        b[:, [1, 4]] = b[:, [4, 1]]
+        b[::2, 6] = rng.integers(30, 40, 3)
     a, b = [np.where(duplicate_slots(x), -1, x) for x in (a, b)]
     got = align_labels(a, b, compiled)
-    assert (got >= 0).sum() > 5
+    assert (got >= 0).sum() > (20 if similar else 5)
     for i in range(6):
         for c in range(12):
             hits = np.nonzero((b[i] == a[i, c]) & (a[i, c] >= 0))[0]

@@ -59,7 +59,7 @@ def valid_payloads() -> tuple[bytes, ...]:
     ledger.sent([2], "consensus", 100)
     out += [encode(control()), encode(report_msg()), encode(ledger.stats("t", "agent", 1, [])),
             encode(ConsensusDone(run="t", sender=1, t=3, iteration=2)),
-            encode(RunEvent(run="t", sender=0, record='{"kind": "drop", "t": 3, "robots": [1, 2]}')),
+            encode(RunEvent(run="t", sender=0, record='{"kind": "drop", "robots": [1, 2]}')),
             encode(Metrics(run="t", sender=0, timesteps=np.array([4], I32),
                            robots=np.array([2], I32), map_error=np.array([np.nan]),
                            pose_error=np.array([0.5]), coverage=np.array([9], I32)))]
@@ -149,7 +149,7 @@ def spoil(payload: bytes, how: str, pick: Callable[[int], int]) -> bytes:
     elif how == "missing":
         del body[names[pick(len(names))]]
     elif how == "bool":
-        name = [k for k in arrays if body[k][0] == "|b1" and body[k][2]][0]
+        name = next(k for k in arrays if body[k][0] == "|b1" and body[k][2])
         data = bytearray(body[name][2])
         data[pick(len(data))] = 2 + pick(254)
         body[name][2] = bytes(data)
