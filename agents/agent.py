@@ -451,6 +451,8 @@ class Agent:
                       robot: int) -> tuple[np.ndarray, bool] | None:
         """A detection of ``robot`` (one with heading if there is one): (range, bearing,
         heading) and whether the heading was measured."""
+        if not det_ids.size:
+            return None
         hit = np.nonzero(det_ids == robot)[0]
         if not hit.size:
             return None
@@ -577,7 +579,15 @@ class Agent:
         self_w, ws = metropolis_weights(len(step.neighbours),
                                         np.array([m.degree for m in msgs]))
         self_w = 1.0 - ws.sum()
-        views = [self._view(step, m, float(w)) for m, w in zip(msgs, ws, strict=True)]
+        views = []
+        mine = None if self.params.known else best_map(self.ps)
+        for m, w in zip(msgs, ws, strict=True):
+            labels = m.labels
+            if mine is not None:
+                labels, unified = self._associate(m, mine)
+                if unified:  # our labels changed: so did the best map's
+                    mine = best_map(self.ps)
+            views.append(self._view(step, m, float(w), labels))
         method = self.config.method
         ps = self.ps
         if method == "weight":
@@ -595,21 +605,28 @@ class Agent:
             add_missing_landmarks(ps, views, SHARE_MIN_COUNT, self.config.map_gate,
                                   self.params.kernels)
 
-    def _view(self, step: Step, m: ConsensusMsg, weight: float) -> NeighbourView:
-        labels = m.labels
-        if not self.params.known:
-            mine_m, mine_c, mine_l = best_map(self.ps)
-            b = int(np.argmax(m.log_w))
-            used = m.labels[b] >= 0
-            pairs = match_maps(mine_m, mine_c, mine_l, np.asarray(m.means[b, used], float),
-                               np.asarray(m.covs[b, used], float), m.labels[b, used],
-                               self.config.map_gate)
-            unify(self.ps, pairs)
-            if pairs.size:
-                target = pairs.min(axis=1)
-                change = pairs[:, 1] != target
-                labels = relabel(labels, pairs[change, 1], target[change])
-                labels = np.where(duplicate_slots(labels), -1, labels)
+    def _associate(self, m: ConsensusMsg, mine: tuple[np.ndarray, np.ndarray, np.ndarray]
+                   ) -> tuple[np.ndarray, bool]:
+        """Global data association (20)-(22) of our best map ``mine`` (``best_map``) with
+        the neighbour's: pairs take the smaller label on both sides. Returns the
+        neighbour's labels so relabelled, and whether any pair was found (then ours
+        changed too)."""
+        b = int(np.argmax(m.log_w))
+        used = m.labels[b] >= 0
+        pairs = match_maps(*mine, np.asarray(m.means[b, used], float),
+                           np.asarray(m.covs[b, used], float), m.labels[b, used],
+                           self.config.map_gate)
+        if not pairs.size:
+            return m.labels, False
+        unify(self.ps, pairs)
+        target = pairs.min(axis=1)
+        change = pairs[:, 1] != target
+        labels = relabel(m.labels, pairs[change, 1], target[change])
+        return np.where(duplicate_slots(labels), -1, labels), True
+
+    def _view(self, step: Step, m: ConsensusMsg, weight: float, labels: np.ndarray
+              ) -> NeighbourView:
+        """What fusion needs of neighbour message ``m`` (its labels as associated)."""
         pair = step.pairing.get(m.sender)
         if pair is None or pair.shape[0] != self.ps.n:
             pair = step.pairing[m.sender] = rank_pairing(self.ps.log_w, m.log_w)
