@@ -615,7 +615,7 @@ class Agent:
         used = m.labels[b] >= 0
         pairs = match_maps(*mine, np.asarray(m.means[b, used], float),
                            np.asarray(m.covs[b, used], float), m.labels[b, used],
-                           self.config.map_gate)
+                           self.config.map_gate, self.params.kernels)
         if not pairs.size:
             return m.labels, False
         unify(self.ps, pairs)

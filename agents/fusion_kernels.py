@@ -1,5 +1,6 @@
 """The consensus kernels (numba): label alignment, the landmark fusion in information
-form and the state change, as loops over particles and slots. At a few dozen landmarks
+form, the state change, the labels two maps do not share and a particle set's width,
+as loops over particles and slots. At a few dozen landmarks
 per particle numpy spends most of its time between operations; these do the same
 arithmetic in one pass. ``agents.consensus`` keeps the numpy functions as the
 reference that tests compare these with. Import through ``agents.kernels.fusion``:
@@ -194,3 +195,37 @@ def missing(labels: np.ndarray, means: np.ndarray, covs: np.ndarray, width: int,
                 out[k, 0], out[k, 1] = i, c
                 k += 1
     return out[:k]
+
+
+@njit(cache=True)
+def width(labels: np.ndarray) -> int:
+    """``agents.particles.ParticleSet.width``: one past the last column with an
+    occupied slot, searched from the right.  labels : (N, C)"""
+    n, c = labels.shape
+    for s in range(c - 1, -1, -1):
+        for i in range(n):
+            if labels[i, s] >= 0:
+                return s + 1
+    return 0
+
+
+@njit(cache=True)
+def _absent(labels: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """Indices, ascending, of the entries of ``labels`` that ``others`` lacks."""
+    keys = np.sort(others)
+    out = np.empty(labels.shape[0], dtype=np.intp)
+    k = 0
+    for i in range(labels.shape[0]):
+        j = np.searchsorted(keys, labels[i])
+        if j >= keys.shape[0] or keys[j] != labels[i]:
+            out[k] = i
+            k += 1
+    return out[:k]
+
+
+@njit(cache=True)
+def unshared(labels_a: np.ndarray, labels_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The first step of ``agents.global_association.match_indices``: indices of the
+    labels of ``a`` that ``b`` lacks, and of those of ``b`` that ``a`` lacks, each
+    ascending, by binary search.  labels_a : (A,);  labels_b : (B,)"""
+    return _absent(labels_a, labels_b), _absent(labels_b, labels_a)

@@ -11,25 +11,38 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from agents import kernels
 from agents.linalg import inv2, mahalanobis2
 from agents.particles import ParticleSet
 
 _FAR = 1e12
 
 
+def unshared(labels_a: np.ndarray, labels_b: np.ndarray, compiled: bool = False
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the labels of ``a`` that ``b`` lacks and of those of ``b`` that ``a``
+    lacks, each ascending. ``compiled``: through ``agents.fusion_kernels``.
+
+    labels_a : shape (A,);  labels_b : shape (B,)  ->  two int arrays
+    """
+    if compiled:
+        return kernels.fusion().unshared(labels_a, labels_b)
+    # A few hundred labels at most: the full comparison beats np.isin's sorting.
+    same = labels_a[:, None] == labels_b[None, :]
+    return np.nonzero(~same.any(axis=1))[0], np.nonzero(~same.any(axis=0))[0]
+
+
 def match_indices(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
                   means_b: np.ndarray, covs_b: np.ndarray, labels_b: np.ndarray,
-                  gate: float) -> tuple[np.ndarray, np.ndarray]:
+                  gate: float, compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Indices (ia, ib) of landmarks judged the same, among those whose labels the other
     map lacks: a one-to-one assignment on the Mahalanobis distance, within ``gate``.
+    ``compiled``: the labels compared through ``agents.fusion_kernels``.
 
     means_* : shape (A, 2) / (B, 2);  covs_* : shape (A, 2, 2) / (B, 2, 2);
     labels_* : shape (A,) / (B,);  gate : chi-square bound  ->  two int arrays, shape (P,)
     """
-    # A few hundred labels at most: the full comparison beats np.isin's sorting.
-    same = labels_a[:, None] == labels_b[None, :]
-    ia = np.nonzero(~same.any(axis=1))[0]
-    ib = np.nonzero(~same.any(axis=0))[0]
+    ia, ib = unshared(labels_a, labels_b, compiled)
     if ia.size == 0 or ib.size == 0:
         return ia[:0], ib[:0]
     d = means_a[ia, None, :] - means_b[None, ib, :]
@@ -43,12 +56,13 @@ def match_indices(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
 
 def match_maps(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
                means_b: np.ndarray, covs_b: np.ndarray, labels_b: np.ndarray,
-               gate: float) -> np.ndarray:
+               gate: float, compiled: bool = False) -> np.ndarray:
     """Label pairs (a, b), a != b, judged to be the same landmark (see match_indices).
 
     ->  int64 array, shape (P, 2)
     """
-    ia, ib = match_indices(means_a, covs_a, labels_a, means_b, covs_b, labels_b, gate)
+    ia, ib = match_indices(means_a, covs_a, labels_a, means_b, covs_b, labels_b, gate,
+                           compiled)
     return np.stack([labels_a[ia], labels_b[ib]], axis=1)
 
 

@@ -29,7 +29,7 @@ def slam() -> ModuleType:
 @cache
 def fusion() -> ModuleType:
     """``agents.fusion_kernels``: ``align_labels``, ``information``, ``fuse_add``,
-    ``fuse_finish``, ``state_change``, ``missing``."""
+    ``fuse_finish``, ``state_change``, ``missing``, ``width``, ``unshared``."""
     return importlib.import_module("agents.fusion_kernels")
 
 
@@ -68,3 +68,5 @@ def warm_up() -> None:
     counts = readonly(np.ones((n, c), dtype=np.int16))
     k.missing(labels, means, covs, c, readonly(labels), counts, readonly(means),
               readonly(covs), np.arange(n, dtype=np.intp), align, 0, 9.0)
+    k.width(labels)
+    k.unshared(labels[0], labels[1])  # best maps are gathered: writable copies

@@ -14,11 +14,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from agents import kernels
 from agents.linalg import logsumexp
 from agents.se2 import compose, transform_covs, transform_points
 
 EMPTY = -1
 COUNT_MAX = 1000
+
+
+def width_of(labels: np.ndarray) -> int:
+    """One past the last column of ``labels`` (N, C) with an occupied slot (numpy: the
+    reference of the kernel)."""
+    used = labels >= 0
+    return int(used.any(axis=0).nonzero()[0].max() + 1) if used.any() else 0
 
 
 def mint_labels(robot: int, t: int, index: np.ndarray) -> np.ndarray:
@@ -87,9 +95,12 @@ class ParticleSet:
 
     @property
     def width(self) -> int:
-        """Columns that hold any landmark: every slot at or beyond it is empty."""
-        used = self.labels >= 0
-        return int(used.any(axis=0).nonzero()[0].max() + 1) if used.any() else 0
+        """Columns that hold any landmark: every slot at or beyond it is empty (through
+        ``agents.fusion_kernels.width`` where numba is installed: asked for several
+        times per consensus iteration, it costs numpy five operations)."""
+        if kernels.AVAILABLE:
+            return int(kernels.fusion().width(self.labels))
+        return width_of(self.labels)
 
     def weights(self) -> np.ndarray:
         """Normalised linear weights, shape (N,)."""

@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from agents import kernels
 from agents.consensus import (
     NeighbourView,
     add_missing_landmarks,
@@ -22,8 +23,8 @@ from agents.consensus import (
     state_change,
     weight_consensus_weights,
 )
-from agents.global_association import duplicate_slots, match_maps, relabel, unify
-from agents.particles import ParticleSet
+from agents.global_association import duplicate_slots, match_maps, relabel, unify, unshared
+from agents.particles import ParticleSet, width_of
 from tests.factories import random_particles
 
 
@@ -95,6 +96,42 @@ def test_align_labels_matches_a_naive_search(compiled: bool, similar: bool) -> N
         for c in range(12):
             hits = np.nonzero((b[i] == a[i, c]) & (a[i, c] >= 0))[0]
             assert got[i, c] == (hits[0] if hits.size else -1)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 6), st.integers(0, 9), st.floats(0.0, 1.0), st.integers(0, 10_000))
+def test_the_width_kernel_finds_the_last_occupied_column(n: int, c: int, fill: float,
+                                                         seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    labels = np.where(rng.random((n, c)) < fill, rng.integers(0, 50, (n, c)), -1)
+    used = [s for s in range(c) if (labels[:, s] >= 0).any()]
+    want = used[-1] + 1 if used else 0
+    assert width_of(labels) == want
+    if kernels.AVAILABLE:
+        assert kernels.fusion().width(labels) == want
+
+
+@pytest.mark.parametrize(("rows", "want"), [([[5, -1, -1], [-1, -1, -1]], 1),
+                                           ([[-1, -1, 7], [3, -1, -1]], 3),
+                                           ([[-1, -1]], 0), ([[]], 0)])
+def test_the_width_at_the_edges(rows: list[list[int]], want: int) -> None:
+    labels = np.array(rows, dtype=np.int64).reshape(len(rows), -1)
+    assert width_of(labels) == want
+    if kernels.AVAILABLE:
+        assert kernels.fusion().width(labels) == want
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(-3, 40), unique=True, max_size=25),
+       st.lists(st.integers(-3, 40), unique=True, max_size=25))
+def test_unshared_labels_are_those_the_other_map_lacks(compiled: bool, a: list[int],
+                                                       b: list[int]) -> None:
+    if compiled and not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    ia, ib = unshared(np.array(a, dtype=np.int64), np.array(b, dtype=np.int64), compiled)
+    assert ia.tolist() == [i for i, x in enumerate(a) if x not in b]
+    assert ib.tolist() == [i for i, x in enumerate(b) if x not in a]
 
 
 def test_identical_sets_are_a_fixed_point_of_both_methods() -> None:
