@@ -193,32 +193,39 @@ def test_mutated_valid_messages_only_raise_protocol_error(data: st.DataObject) -
         decode(bytes(payload))
 
 
-@settings(max_examples=60, deadline=None)
-@given(st.integers(0, 10_000), st.sampled_from(["none", "nan mean", "inf cov", "asym",
-                                                "not pd", "bad label", "empty nan"]),
+_PROBLEMS = ["none", "nan mean", "inf cov", "asym", "not pd", "bad label", "empty nan"]
+
+
+@settings(max_examples=120, deadline=None)
+@given(st.integers(0, 10_000), st.lists(st.sampled_from(_PROBLEMS), min_size=1, max_size=2),
        st.sampled_from(["<f8", "<f4"]))
 def test_compiled_landmark_check_finds_what_the_numpy_reference_finds(
-        seed: int, problem: str, dtype: str) -> None:
+        seed: int, problems: list[str], dtype: str) -> None:
+    """One or two slots spoiled, each in its own way: both checks name the same
+    problem (the reference's first kind of problem, wherever its slot is)."""
     pytest.importorskip("numba")
     rng = np.random.default_rng(seed)
     ps = random_particles(int(rng.integers(1, 6)), int(rng.integers(1, 6)), seed=seed)
     ps.labels[rng.random(ps.labels.shape) < 0.3] = -1
-    i, s = int(rng.integers(ps.n)), int(rng.integers(ps.labels.shape[1]))
-    ps.labels[i, s] = max(int(ps.labels[i, s]), 0)
     means, covs = ps.means.astype(dtype), ps.covs.astype(dtype)
-    if problem == "nan mean":
-        means[i, s, 1] = np.nan
-    elif problem == "inf cov":
-        covs[i, s, 1, 0] = np.inf
-    elif problem == "asym":
-        covs[i, s, 0, 1] += 0.5
-    elif problem == "not pd":
-        covs[i, s] = [[1.0, 2.0], [2.0, 1.0]]
-    elif problem == "bad label":
-        ps.labels[i, s] = -2
-    elif problem == "empty nan":  # not finite even where no landmark is
-        ps.labels[i, s] = -1
-        covs[i, s, 0, 0] = np.nan
+    for problem in problems:
+        i, s = int(rng.integers(ps.n)), int(rng.integers(ps.labels.shape[1]))
+        ps.labels[i, s] = max(int(ps.labels[i, s]), 0)
+        covs[i, s] = np.eye(2)
+        if problem == "nan mean":
+            means[i, s, 1] = np.nan
+        elif problem == "inf cov":
+            covs[i, s, 1, 0] = np.inf
+        elif problem == "asym":
+            covs[i, s, 0, 1] += 0.5
+        elif problem == "not pd":
+            covs[i, s] = [[1.0, 2.0], [2.0, 1.0]]
+        elif problem == "bad label":
+            ps.labels[i, s] = -2
+        elif problem == "empty nan":  # not finite even where no landmark is
+            ps.labels[i, s] = -1
+            covs[i, s, 0, 0] = np.nan
     found = landmarks_problem(means, covs, ps.labels, compiled=True)
     assert found == landmarks_problem(means, covs, ps.labels, compiled=False)
-    assert (found is None) == (problem == "none")
+    if problems == ["none"]:
+        assert found is None
