@@ -121,17 +121,16 @@ def fast_decoder(cls: type, max_elements: int) -> Callable[[dict[str, Any]], Any
         v = f"f{i}"
         names.append((name, v))
         body.append(f"{v} = body.get({name!r}, _REQUIRED)")
+        # Only scalars have defaults (schema.array gives none), so every dimension is
+        # bound by a field that is always there.
+        checks = (_array_lines(v, spec, bound, max_elements, const)
+                  if isinstance(spec, ArraySpec) else _scalar_lines(v, spec, const))
         if default is REQUIRED:
             body.append(f"if {v} is _REQUIRED: return None")
-            checks = (_array_lines(v, spec, bound, max_elements, const)
-                      if isinstance(spec, ArraySpec) else _scalar_lines(v, spec, const))
             body.extend(checks)
         else:
-            checks = (_array_lines(v, spec, bound, max_elements, const)
-                      if isinstance(spec, ArraySpec) else _scalar_lines(v, spec, const))
-            body.append(f"if {v} is _REQUIRED: {v} = {const(default)}")
-            body.append("else:")
-            body.extend("    " + line for line in checks)
+            body += [f"if {v} is _REQUIRED: {v} = {const(default)}", "else:",
+                     *("    " + line for line in checks)]
     values = ", ".join(f"{name!r}: {v}" for name, v in names)
     dims = ", ".join(f"{d!r}: dim_{d}" for d in sorted(bound))
     body.append(f"msg = _assemble(_cls, {{{values}}})")
