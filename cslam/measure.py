@@ -7,6 +7,7 @@ association, one observation every 8 control steps, averaged over a run),
 ``consensus_local_ms`` (one consensus iteration in one process vs particles and
 neighbours), ``consensus_iteration_ms`` (25 particles, 100 landmarks, two agent
 processes over Zenoh), ``bytes_per_iteration`` (one particle set, full and compact),
+``codec_ms`` (ms per message to encode and decode it, full, and compact as a delta),
 ``compact_bytes_ratio`` (bytes per timestep, compact over full, default scenario),
 ``realtime_factor`` (default `cslam run`), ``scaling`` (robots -> wall seconds per
 timestep of `cslam run`, lock-step, separate teams of 4: each robot's work that of the
@@ -25,18 +26,27 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from agents import kernels
 from agents.agent import CONSENSUS, SENSE, Agent, Received
 from agents.compact import CompactCodec
 from agents.fastslam import FilterParams, predict, slam_step
 from agents.particles import ParticleSet
 from agents.se2 import wrap_angle
-from protocol import AgentConfig, ConsensusMsg, SensorData, decode, encode, peek
+from protocol import (
+    AgentConfig,
+    ConsensusCompact,
+    ConsensusMsg,
+    SensorData,
+    decode,
+    encode,
+    peek,
+)
 from world.scenario import Scenario, load_scenario, parse_scenario
 from world.simulation import World
 
@@ -209,21 +219,69 @@ def particle_set(run: str, robot: int, n: int, iteration: int) -> ConsensusMsg:
         frame_T=np.zeros((0, 3)))
 
 
+@dataclass
+class Exchange:
+    """Robot 1's particle set of ``n`` particles as it goes to robot 2: ``msg`` in
+    full, ``first`` compact as a full set, and, once robot 2 has acknowledged it, the
+    next iteration's state (a tenth of the landmarks moved: ``moved``, of ``ps``) that
+    robot 1's ``codec`` sends as a delta to robot 2's ``peer``."""
+
+    msg: ConsensusMsg
+    first: ConsensusCompact
+    moved: ConsensusMsg
+    ps: ParticleSet
+    codec: CompactCodec
+    peer: CompactCodec
+
+    @classmethod
+    def of(cls, n: int) -> Exchange:
+        msg = particle_set("bench", 1, n, 1)
+        ps = ParticleSet(msg.log_w.copy(), msg.poses.copy(), msg.means.copy(),
+                         msg.covs.copy(), msg.labels.copy(), msg.counts.copy())
+        codec, peer = CompactCodec(1, kernels.AVAILABLE), CompactCodec(2, kernels.AVAILABLE)
+        first = codec.outgoing(msg, ps, [2])
+        peer.incoming(first)
+        codec.incoming(peer.outgoing(particle_set("bench", 2, n, 1), ps.copy(), [1]))
+        ps.means[:, : LANDMARKS // 10] += 0.5
+        return cls(msg, first, replace(msg, iteration=2, means=ps.means), ps, codec, peer)
+
+    def delta(self) -> ConsensusCompact:
+        """Robot 1's compact message of the moved state (the same each time)."""
+        return self.codec.outgoing(self.moved, self.ps, [2])
+
+
 def bytes_per_iteration(n: int) -> dict[str, int]:
     """Encoded size of one particle set: full, compact as a full set, and compact as a
     delta in which a tenth of the landmarks moved."""
-    msg = particle_set("bench", 1, n, 1)
-    ps = ParticleSet(msg.log_w.copy(), msg.poses.copy(), msg.means.copy(), msg.covs.copy(),
-                     msg.labels.copy(), msg.counts.copy())
-    codec, peer = CompactCodec(1), CompactCodec(2)
-    first = codec.outgoing(msg, ps, [2])
-    peer.incoming(first)
-    ack = peer.outgoing(particle_set("bench", 2, n, 1), ps.copy(), [1])
-    codec.incoming(ack)
-    ps.means[:, : LANDMARKS // 10] += 0.5
-    second = codec.outgoing(replace(msg, iteration=2, means=ps.means), ps, [2])
-    return {"full": len(encode(msg)), "compact_full_set": len(encode(first)),
-            "compact_delta_10pct": len(encode(second))}
+    ex = Exchange.of(n)
+    return {"full": len(encode(ex.msg)), "compact_full_set": len(encode(ex.first)),
+            "compact_delta_10pct": len(encode(ex.delta()))}
+
+
+def codec_ms(n: int, rounds: int = 200) -> dict[str, float]:
+    """Median ms per message of what each encoding costs the processes: full, encode
+    and decode; compact, a 10% delta made (with the sender's rebuild of what its
+    receivers will hold) and encoded, and decoded and rebuilt by the receiver."""
+    ex = Exchange.of(n)
+    payload, delta = encode(ex.msg), encode(ex.delta())
+
+    def receive() -> None:
+        msg = decode(delta)
+        assert isinstance(msg, ConsensusCompact)
+        ex.peer.incoming(msg)
+
+    steps: dict[str, Callable[[], object]] = {
+        "full_encode": lambda: encode(ex.msg), "full_decode": lambda: decode(payload),
+        "compact_send": lambda: encode(ex.delta()), "compact_receive": receive}
+    out = {}
+    for name, step in steps.items():
+        times = []
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            step()
+            times.append(time.perf_counter() - t0)
+        out[name] = 1e3 * statistics.median(times)
+    return out
 
 
 # --- over Zenoh -------------------------------------------------------------------------
@@ -422,6 +480,11 @@ def run_bench(quick: bool) -> dict[str, Any]:
           "(target at 25: <= 3 ms)", flush=True)
     result["bytes_per_iteration"] = {str(n): bytes_per_iteration(n) for n in (25, 100)}
     print(f"bytes per particle set: {result['bytes_per_iteration']}", flush=True)
+    result["codec_ms"] = {str(n): codec_ms(n) for n in (25, 100)}
+    for n, c in result["codec_ms"].items():
+        print(f"ms per message, {n} particles: full encode {c['full_encode']:.3f}, decode "
+              f"{c['full_decode']:.3f}; compact 10% delta sent {c['compact_send']:.3f}, "
+              f"received {c['compact_receive']:.3f}", flush=True)
     ratio = compact_bytes_ratio(150 if quick else None)
     result["compact_bytes_ratio"] = ratio["ratio"]
     result["compact"] = ratio

@@ -4,9 +4,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from cslam.bench import scaling_figure
 from cslam.measure import (
+    Exchange,
     bytes_per_iteration,
+    codec_ms,
     consensus_local_ms,
     simultaneous,
     zenoh_iteration_ms,
@@ -17,6 +21,17 @@ def test_compact_particle_sets_are_smaller_and_deltas_smaller_still() -> None:
     sizes = bytes_per_iteration(25)
     assert sizes["compact_full_set"] < 0.45 * sizes["full"]
     assert sizes["compact_delta_10pct"] < 0.2 * sizes["compact_full_set"]
+
+
+def test_the_codec_timings_time_deltas_that_the_receiver_rebuilds() -> None:
+    ex = Exchange.of(25)
+    for _ in range(3):  # what codec_ms repeats stays a delta on the acknowledged state
+        delta = ex.delta()
+        assert delta.base_iteration == 1 and delta.ent_label.size == 25 * 10
+        back = ex.peer.incoming(delta)
+        np.testing.assert_allclose(back.means, ex.moved.means, atol=1e-4)
+    assert set(codec_ms(25, rounds=3)) == {"full_encode", "full_decode", "compact_send",
+                                            "compact_receive"}
 
 
 def test_scaling_figure_is_a_png(tmp_path: Path) -> None:
