@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agents import kernels
 from agents.consensus import align_labels
 from agents.particles import EMPTY, ParticleSet
 from protocol import ConsensusCompact, ConsensusMsg, ProtocolError
@@ -41,36 +42,69 @@ class Landmarks:
     rem_label: np.ndarray
 
 
-def _wire_values(ps: ParticleSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Means (N, C, 2) and covariances (N, C, 3) as float32, counts (N, C) as bytes.
-    A covariance that float32 rounding would leave not positive definite is widened."""
-    means = ps.means.astype(np.float32)
-    c = ps.covs
+def _wire(means: np.ndarray, covs: np.ndarray, counts: np.ndarray
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Landmarks as they travel: means (..., 2) and covariances (..., 3) as float32,
+    counts (...) as bytes. A covariance that float32 rounding would leave not positive
+    definite is widened.   means : (..., 2);  covs : (..., 2, 2);  counts : (...)"""
+    means = means.astype(np.float32)
+    c = covs
     covs = np.stack([c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]], axis=-1).astype(np.float32)
     det = covs[..., 0].astype(np.float64) * covs[..., 2] - covs[..., 1].astype(np.float64) ** 2
     bad = det <= 0
     if bad.any():
         covs[bad, 0] *= np.float32(1 + 1e-5)
         covs[bad, 2] *= np.float32(1 + 1e-5)
-    counts = np.clip(ps.counts, 0, COUNT_CAP).astype(np.uint8)
-    return means, covs, counts
+    return means, covs, np.clip(counts, 0, COUNT_CAP).astype(np.uint8)
 
 
 def _index_dtype(size: int) -> type:
     return np.int16 if size < np.iinfo(np.int16).max else np.int32
 
 
+def delta_flags(ps: ParticleSet, base: ParticleSet, ancestry: np.ndarray, align: np.ndarray,
+                compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Which of our landmarks a delta against ``base`` carries (new, or moved as it
+    travels: a mean by more than ``CHANGE_M``, a covariance entry by more than
+    ``CHANGE_COV`` of its scale, another count) and which of the base's it removes (its
+    rows hold them, our particles do not). ``compiled``: in one pass through
+    ``agents.compact_kernels`` (same result).
+
+    ancestry : (N,), each particle's base row;  align : (N, C), our slot -> the base
+    row's slot with its label (-1: none)  ->  changed (N, C), removed (N, C_b)
+    """
+    if compiled:
+        return kernels.compact().delta_flags(ps.means, ps.covs, ps.counts, ps.labels,
+                                             base.means, base.covs, base.counts,
+                                             base.labels, ancestry, align)
+    occupied = ps.labels >= 0
+    means, covs, counts = _wire(ps.means, ps.covs, ps.counts)
+    # Base row ancestry[i]'s slot slot[i, s], by flat index: np.take gathers rows of a
+    # 2-D array several times faster than indexing by two index arrays.
+    flat = ancestry[:, None] * base.capacity + np.maximum(align, 0)
+    b_means, b_covs, b_counts = (np.take(v.reshape(-1, *v.shape[2:]), flat, axis=0)
+                                 for v in _wire(base.means, base.covs, base.counts))
+    limit = CHANGE_COV * np.maximum(np.abs(b_covs[..., 0]) + np.abs(b_covs[..., 2]), 1e-12)
+    dm, dc = np.abs(means - b_means), np.abs(covs - b_covs)
+    # Entry by entry: numpy reduces a last axis of two or three slowly.
+    moved = ((dm[..., 0] > CHANGE_M) | (dm[..., 1] > CHANGE_M) | (dc[..., 0] > limit)
+             | (dc[..., 1] > limit) | (dc[..., 2] > limit) | (counts != b_counts))
+    kept = np.zeros((ps.n, base.capacity), dtype=bool)
+    r, c = np.nonzero(occupied & (align >= 0))
+    kept[r, align[r, c]] = True
+    return occupied & ((align < 0) | moved), (base.labels[ancestry] >= 0) & ~kept
+
+
 def encode(ps: ParticleSet, base: ParticleSet | None, compiled: bool = False) -> Landmarks:
     """The landmarks of ``ps`` against ``base`` (None: a full set). ``ps.origin`` gives
-    each particle's row in the base. ``compiled``: labels aligned by the compiled kernel.
+    each particle's row in the base. ``compiled``: labels aligned and the delta found by
+    the compiled kernels.
 
     ps : N particles, C slots;  base : N_b particles (the receivers' rebuilt state)
     """
     n = ps.n
-    occupied = ps.labels >= 0
-    means, covs, counts = _wire_values(ps)
     if base is None:
-        changed = occupied
+        changed = ps.labels >= 0
         removed = np.zeros((n, 0), dtype=bool)
         base_labels = np.zeros((n, 0), dtype=np.int64)
         ancestry = np.arange(n, dtype=np.int32)
@@ -78,32 +112,17 @@ def encode(ps: ParticleSet, base: ParticleSet | None, compiled: bool = False) ->
         ancestry = ps.origin.astype(np.int32)
         base_labels = base.labels[ancestry]
         align = align_labels(ps.labels, base_labels, compiled)  # our slot -> base row's
-        slot = np.maximum(align, 0)
-        # Base row ancestry[i]'s slot slot[i, s], by flat index: np.take gathers rows of
-        # a 2-D array several times faster than indexing by two index arrays.
-        flat = ancestry[:, None] * base.capacity + slot
-        b_means, b_covs, b_counts = (np.take(v.reshape(-1, *v.shape[2:]), flat, axis=0)
-                                     for v in _wire_values(base))
-        limit = CHANGE_COV * np.maximum(np.abs(b_covs[..., 0]) + np.abs(b_covs[..., 2]), 1e-12)
-        dm, dc = np.abs(means - b_means), np.abs(covs - b_covs)
-        # Entry by entry: numpy reduces a last axis of two or three slowly.
-        moved = ((dm[..., 0] > CHANGE_M) | (dm[..., 1] > CHANGE_M) | (dc[..., 0] > limit)
-                 | (dc[..., 1] > limit) | (dc[..., 2] > limit)
-                 | (counts != b_counts))
-        changed = occupied & ((align < 0) | moved)
-        kept = np.zeros(base_labels.shape, dtype=bool)
-        r, c = np.nonzero(occupied & (align >= 0))
-        kept[r, align[r, c]] = True
-        removed = (base_labels >= 0) & ~kept
+        changed, removed = delta_flags(ps, base, ancestry, align, compiled)
     e_p, e_c = np.nonzero(changed)
     r_p, r_c = np.nonzero(removed)
     labels = np.concatenate([ps.labels[e_p, e_c], base_labels[r_p, r_c]])
     table, index = np.unique(labels, return_inverse=True)
     idx = index.astype(_index_dtype(table.size))
+    means, covs, counts = _wire(ps.means[e_p, e_c], ps.covs[e_p, e_c], ps.counts[e_p, e_c])
     return Landmarks(
         ancestry=ancestry, label_table=table.astype(np.int64),
         ent_rows=np.bincount(e_p, minlength=n).astype(np.int32), ent_label=idx[:e_p.size],
-        ent_means=means[e_p, e_c], ent_covs=covs[e_p, e_c], ent_counts=counts[e_p, e_c],
+        ent_means=means, ent_covs=covs, ent_counts=counts,
         rem_rows=np.bincount(r_p, minlength=n).astype(np.int32), rem_label=idx[e_p.size:])
 
 

@@ -1,6 +1,7 @@
 """Where the compiled kernels (numba) come from: ``slam()`` gives the FastSLAM 1.0
 kernels (``agents.filter_kernels``), ``fusion()`` the consensus ones
-(``agents.fusion_kernels``). numba is imported only when one is first asked for, so
+(``agents.fusion_kernels``), ``compact()`` the compact encoding's
+(``agents.compact_kernels``). numba is imported only when one is first asked for, so
 processes that never use them start faster; ``warm_up()`` loads them from numba's
 cache (compiling them the first time on a machine) before a process joins a run. Without
 numba, ``AVAILABLE`` is False and everything runs through the numpy reference
@@ -31,6 +32,12 @@ def fusion() -> ModuleType:
     """``agents.fusion_kernels``: ``align_labels``, ``information``, ``fuse_add``,
     ``fuse_finish``, ``state_change``, ``missing``, ``width``, ``unshared``."""
     return importlib.import_module("agents.fusion_kernels")
+
+
+@cache
+def compact() -> ModuleType:
+    """``agents.compact_kernels``: ``delta_flags``."""
+    return importlib.import_module("agents.compact_kernels")
 
 
 def readonly(a: np.ndarray) -> np.ndarray:
@@ -69,4 +76,7 @@ def warm_up() -> None:
     k.missing(labels, means, covs, c, readonly(labels), counts, readonly(means),
               readonly(covs), np.arange(n, dtype=np.intp), align, 0, 9.0)
     k.width(labels)
+    compact().delta_flags(means, covs, np.ones((n, c), np.int16), labels, means, covs,
+                          np.ones((n, c), np.int16), labels, np.arange(n, dtype=np.int32),
+                          align)
     k.unshared(labels[0], labels[1])  # best maps are gathered: writable copies

@@ -5,8 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from agents.compact import CompactCodec, decode, encode
+from agents import kernels
+from agents.compact import CHANGE_M, CompactCodec, decode, delta_flags, encode
+from agents.consensus import align_labels
 from agents.particles import ParticleSet
 from protocol import ConsensusCompact, ProtocolError
 from protocol import decode as decode_bytes
@@ -91,3 +95,59 @@ def test_codecs_agree_on_bases_through_acknowledgements() -> None:
     # A receiver without the base refuses the delta with a reason.
     with pytest.raises(ProtocolError, match="not held"):
         CompactCodec(3).incoming(m2)
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 10_000))
+def test_the_delta_kernel_flags_what_numpy_flags(seed: int) -> None:
+    """A base (the receivers' state, float32 values) and a set descended from it: some
+    rows drawn twice, labels dropped and added, landmarks moved by less than, exactly
+    and more than the threshold as it travels, covariances that float32 leaves
+    singular, counts beyond what a byte holds."""
+    rng = np.random.default_rng(seed)
+    n, m = int(rng.integers(1, 6)), int(rng.integers(1, 7))
+    base = random_particles(n, m, seed=seed)
+    base.means = base.means.astype(np.float32).astype(np.float64)
+    base.labels[rng.random((n, m)) < 0.2] = -1
+    ps = random_particles(n, m + 2, seed=seed + 1)
+    ps.origin = rng.integers(0, n, n)
+    ps.labels = np.where(rng.random((n, m + 2)) < 0.2, -1, rng.integers(0, m + 2, (n, m + 2)))
+    for i in range(n):  # unique labels per row, most of them the base row's
+        row = base.labels[ps.origin[i]]
+        ps.labels[i] = -1
+        for s, lab in enumerate(rng.permutation(np.r_[row[row >= 0], [m, m + 1]])):
+            if rng.random() < 0.8:
+                ps.labels[i, s] = lab
+    base.counts = rng.integers(0, 400, base.labels.shape).astype(np.int16)
+    ps.counts = rng.integers(0, 400, ps.labels.shape).astype(np.int16)
+    singular = [[1.0, 1.0], [1.0, 1.0 + 1e-9]]  # float32 makes it singular: widened
+    for i in range(n):
+        b = ps.origin[i]
+        for s in np.nonzero(ps.labels[i] >= 0)[0]:
+            hit = np.nonzero(base.labels[b] == ps.labels[i, s])[0]
+            if hit.size and rng.random() < 0.7:  # near the base's value
+                k = hit[0]
+                step = rng.choice([0.0, 0.5 * CHANGE_M, 3e-3])
+                ps.means[i, s] = base.means[b, k] + step * rng.choice([-1, 1])
+                if rng.random() < 0.2:  # moved by the threshold exactly, as float32 has it
+                    base.means[b, k, 0] = 0.0
+                    ps.means[i, s, 0] = float(np.float32(CHANGE_M))
+                ps.covs[i, s] = base.covs[b, k] * rng.choice([1.0, 1.0005, 1.01])
+                if rng.random() < 0.2:  # the off-diagonal entry alone
+                    scale = base.covs[b, k, 0, 0] + base.covs[b, k, 1, 1]
+                    ps.covs[i, s] = base.covs[b, k]
+                    ps.covs[i, s, 0, 1] = ps.covs[i, s, 1, 0] = (
+                        base.covs[b, k, 0, 1] + rng.choice([0.5e-3, 2e-3]) * scale)
+                ps.counts[i, s] = rng.choice([base.counts[b, k], 255, 300])
+                if rng.random() < 0.2:
+                    base.covs[b, k] = singular
+                    ps.covs[i, s] = np.array(singular) * rng.choice([1.0, 1.00001])
+            elif rng.random() < 0.2:
+                ps.covs[i, s] = singular
+    ancestry = ps.origin.astype(np.int32)
+    align = align_labels(ps.labels, base.labels[ancestry])
+    want = delta_flags(ps, base, ancestry, align, compiled=False)
+    got = delta_flags(ps, base, ancestry, align, compiled=True)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
