@@ -166,8 +166,7 @@ def decode(log_w: np.ndarray, poses: np.ndarray, lm: Landmarks,
     e_rows = np.repeat(np.arange(n), lm.ent_rows)
     labels = table[lm.ent_label.astype(np.intp)]
     means = lm.ent_means.astype(np.float64)
-    c = lm.ent_covs.astype(np.float64)
-    covs = np.stack([np.stack([c[:, 0], c[:, 1]], -1), np.stack([c[:, 1], c[:, 2]], -1)], -2)
+    covs = lm.ent_covs.astype(np.float64)[:, [0, 1, 1, 2]].reshape(-1, 2, 2)  # sxx sxy syy
     counts = lm.ent_counts.astype(np.int16)
     slot = _slots_of(ps, e_rows, labels, compiled)
     hit = slot >= 0
