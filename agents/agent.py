@@ -585,7 +585,7 @@ class Agent:
             labels = m.labels
             if mine is not None:
                 labels, unified = self._associate(m, mine)
-                if unified:  # our labels changed: so did the best map's
+                if unified:  # our labels may have changed, and the best map's with them
                     mine = best_map(self.ps)
             views.append(self._view(step, m, float(w), labels))
         method = self.config.method
@@ -610,7 +610,7 @@ class Agent:
         """Global data association (20)-(22) of our best map ``mine`` (``best_map``) with
         the neighbour's: pairs take the smaller label on both sides. Returns the
         neighbour's labels so relabelled, and whether any pair was found (then ours
-        changed too)."""
+        may have changed too)."""
         b = int(np.argmax(m.log_w))
         used = m.labels[b] >= 0
         pairs = match_maps(*mine, np.asarray(m.means[b, used], float),
