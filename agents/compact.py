@@ -47,36 +47,37 @@ def _wire(means: np.ndarray, covs: np.ndarray, counts: np.ndarray
     """Landmarks as they travel: means (..., 2) and covariances (..., 3) as float32,
     counts (...) as bytes. A covariance that float32 rounding would leave not positive
     definite is widened.   means : (..., 2);  covs : (..., 2, 2);  counts : (...)"""
-    means = means.astype(np.float32)
-    c = covs
-    covs = np.stack([c[..., 0, 0], c[..., 0, 1], c[..., 1, 1]], axis=-1).astype(np.float32)
-    det = covs[..., 0].astype(np.float64) * covs[..., 2] - covs[..., 1].astype(np.float64) ** 2
+    wire = np.stack([covs[..., 0, 0], covs[..., 0, 1], covs[..., 1, 1]],
+                    axis=-1).astype(np.float32)
+    det = wire[..., 0].astype(np.float64) * wire[..., 2] - wire[..., 1].astype(np.float64) ** 2
     bad = det <= 0
     if bad.any():
-        covs[bad, 0] *= np.float32(1 + 1e-5)
-        covs[bad, 2] *= np.float32(1 + 1e-5)
-    return means, covs, np.clip(counts, 0, COUNT_CAP).astype(np.uint8)
+        wire[bad, 0] *= np.float32(1 + 1e-5)
+        wire[bad, 2] *= np.float32(1 + 1e-5)
+    return means.astype(np.float32), wire, np.clip(counts, 0, COUNT_CAP).astype(np.uint8)
 
 
 def _index_dtype(size: int) -> type:
     return np.int16 if size < np.iinfo(np.int16).max else np.int32
 
 
-def delta_flags(ps: ParticleSet, base: ParticleSet, ancestry: np.ndarray, align: np.ndarray,
-                compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def delta_flags(ps: ParticleSet, base: ParticleSet, ancestry: np.ndarray,
+                base_labels: np.ndarray, align: np.ndarray, compiled: bool = False
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Which of our landmarks a delta against ``base`` carries (new, or moved as it
     travels: a mean by more than ``CHANGE_M``, a covariance entry by more than
     ``CHANGE_COV`` of its scale, another count) and which of the base's it removes (its
     rows hold them, our particles do not). ``compiled``: in one pass through
     ``agents.compact_kernels`` (same result).
 
-    ancestry : (N,), each particle's base row;  align : (N, C), our slot -> the base
-    row's slot with its label (-1: none)  ->  changed (N, C), removed (N, C_b)
+    ancestry : (N,), each particle's base row;  base_labels : (N, C_b), the labels of
+    those rows;  align : (N, C), our slot -> the base row's slot with its label (-1:
+    none)  ->  changed (N, C), removed (N, C_b)
     """
     if compiled:
         return kernels.compact().delta_flags(ps.means, ps.covs, ps.counts, ps.labels,
                                              base.means, base.covs, base.counts,
-                                             base.labels, ancestry, align)
+                                             base_labels, ancestry, align)
     occupied = ps.labels >= 0
     means, covs, counts = _wire(ps.means, ps.covs, ps.counts)
     # Base row ancestry[i]'s slot slot[i, s], by flat index: np.take gathers rows of a
@@ -92,7 +93,7 @@ def delta_flags(ps: ParticleSet, base: ParticleSet, ancestry: np.ndarray, align:
     kept = np.zeros((ps.n, base.capacity), dtype=bool)
     r, c = np.nonzero(occupied & (align >= 0))
     kept[r, align[r, c]] = True
-    return occupied & ((align < 0) | moved), (base.labels[ancestry] >= 0) & ~kept
+    return occupied & ((align < 0) | moved), (base_labels >= 0) & ~kept
 
 
 def encode(ps: ParticleSet, base: ParticleSet | None, compiled: bool = False) -> Landmarks:
@@ -112,7 +113,7 @@ def encode(ps: ParticleSet, base: ParticleSet | None, compiled: bool = False) ->
         ancestry = ps.origin.astype(np.int32)
         base_labels = base.labels[ancestry]
         align = align_labels(ps.labels, base_labels, compiled)  # our slot -> base row's
-        changed, removed = delta_flags(ps, base, ancestry, align, compiled)
+        changed, removed = delta_flags(ps, base, ancestry, base_labels, align, compiled)
     e_p, e_c = np.nonzero(changed)
     r_p, r_c = np.nonzero(removed)
     labels = np.concatenate([ps.labels[e_p, e_c], base_labels[r_p, r_c]])

@@ -47,9 +47,10 @@ def delta_flags(means: np.ndarray, covs: np.ndarray, counts: np.ndarray, labels:
                 ) -> tuple[np.ndarray, np.ndarray]:
     """``agents.compact.delta_flags``: (changed (N, C), removed (N, C_b)).
 
-    means : (N, C, 2);  covs : (N, C, 2, 2);  counts, labels : (N, C);  b_* the base's,
-    (N_b, C_b, ...);  ancestry : (N,), each particle's base row;  align : (N, C), the
-    base slot of each slot's label (-1: none)
+    means : (N, C, 2);  covs : (N, C, 2, 2);  counts, labels : (N, C);  b_means,
+    b_covs, b_counts the base's, (N_b, C_b, ...);  b_labels : (N, C_b), the labels of
+    each particle's base row ancestry[i];  align : (N, C), the base slot of each slot's
+    label (-1: none)
     """
     n, c = labels.shape
     cb = b_labels.shape[1]
@@ -78,5 +79,5 @@ def delta_flags(means: np.ndarray, covs: np.ndarray, counts: np.ndarray, labels:
                 or abs(c0 - b0) > limit or abs(c1 - b1) > limit or abs(c2 - b2) > limit
                 or _wire_count(counts[i, s]) != _wire_count(b_counts[row, k]))
         for k in range(cb):
-            removed[i, k] = b_labels[row, k] >= 0 and not kept[k]
+            removed[i, k] = b_labels[i, k] >= 0 and not kept[k]
     return changed, removed

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from protocol.schema import (
+    MAX_STRING,
     REQUIRED,
     WIRE_DTYPES,
     ArraySpec,
@@ -34,7 +35,6 @@ from protocol.schema import (
 )
 
 NP_DTYPES = {d: np.dtype(d) for d in WIRE_DTYPES}
-MAX_STRING = 1 << 20
 
 
 def _scalar_lines(v: str, spec: ScalarSpec, const: Callable[[Any], str]) -> list[str]:

@@ -23,6 +23,8 @@ SCHEMA_VERSION = 1
 
 M = TypeVar("M")
 
+MAX_STRING = 1 << 20  # characters in a string field
+
 # dtype strings allowed on the wire: little-endian, fixed width, no objects.
 WIRE_DTYPES = frozenset({"<f8", "<f4", "<i8", "<i4", "<i2", "|i1", "|u1", "|b1"})
 
@@ -96,7 +98,7 @@ def check_scalar(name: str, value: Any, spec: ScalarSpec) -> Any:
             raise ProtocolError(f"field {name!r}: expected str, got {type(value).__name__}")
         if spec.choices is not None and value not in spec.choices:
             raise ProtocolError(f"field {name!r}: {value!r} is not one of {spec.choices}")
-        if len(value) > 1 << 20:
+        if len(value) > MAX_STRING:
             raise ProtocolError(f"field {name!r}: string too long")
         return value
     if spec.low is not None and value < spec.low:

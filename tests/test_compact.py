@@ -146,8 +146,9 @@ def test_the_delta_kernel_flags_what_numpy_flags(seed: int) -> None:
             elif rng.random() < 0.2:
                 ps.covs[i, s] = singular
     ancestry = ps.origin.astype(np.int32)
-    align = align_labels(ps.labels, base.labels[ancestry])
-    want = delta_flags(ps, base, ancestry, align, compiled=False)
-    got = delta_flags(ps, base, ancestry, align, compiled=True)
+    base_labels = base.labels[ancestry]
+    align = align_labels(ps.labels, base_labels)
+    want = delta_flags(ps, base, ancestry, base_labels, align, compiled=False)
+    got = delta_flags(ps, base, ancestry, base_labels, align, compiled=True)
     np.testing.assert_array_equal(got[0], want[0])
     np.testing.assert_array_equal(got[1], want[1])
