@@ -210,11 +210,19 @@ def test_an_int_where_a_float_belongs_is_taken_as_that_float() -> None:
     assert msg.change == 2.0 and type(msg.change) is float  # ... to the reference
 
 
-@pytest.mark.parametrize("field", ["det", "det_ids"])
+@pytest.mark.parametrize("field", ["det", "det_ids", "means"])
 def test_an_empty_array_with_a_dimension_over_the_limit_is_refused(field: str) -> None:
+    """Also where the byte count matches (no bytes for no particles): the dimension
+    itself is refused, before the particle set is found empty."""
     payload = next(p for p in valid_payloads() if _kind_and_body(p)[0].KIND == "consensus")
     body = msgpack.unpackb(payload, raw=False)
-    dtype, shape, _ = body[field]
-    body[field] = [dtype, [MAX + 1, *shape[1:]], b""]
+    if field == "means":
+        for name in ("log_w", "poses", "means", "covs", "labels", "counts"):
+            body[name][1][0], body[name][2] = 0, b""
+            if name not in ("log_w", "poses"):  # (N, M, ...): M over the limit
+                body[name][1][1] = MAX + 1
+    else:
+        dtype, shape, _ = body[field]
+        body[field] = [dtype, [MAX + 1, *shape[1:]], b""]
     with pytest.raises(ProtocolError, match=f"field '{field}': array too large"):
         decode(msgpack.packb(body, use_bin_type=True))
