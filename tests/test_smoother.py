@@ -1,0 +1,141 @@
+"""The batch smoother (cslam/smoother.py): its Jacobian, its terms, and that it finds
+the most probable trajectory and map of a run."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from agents.fastslam import FilterParams
+from agents.se2 import compose, inverse
+from cslam.metrics import map_metrics, points_to_world
+from cslam.smoother import MIN_RANGE, initial_guess, problem, residuals, smooth, solve
+from tests.factories import scenario_text
+from world.scenario import parse_scenario
+from world.simulation import World
+
+
+def _run(steps: int, seed: int = 1, extra: str = "") -> tuple[World, list, np.ndarray]:
+    """One robot's data of a small known-association run, and its true poses (T, 3)."""
+    sc = parse_scenario(scenario_text(robots=1, steps=steps, seed=seed, method="single",
+                                      association="known", extra=extra), "s.toml")
+    world = World(sc, "t")
+    data, truth = [], []
+    while (ws := world.step()) is not None:
+        data.append(ws.sensor[1])
+        truth.append(ws.truth.poses[0].copy())
+    return world, data, np.array(truth)
+
+
+def _in_own_frame(world: World, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The true poses and landmarks in the robot's frame, and its true start."""
+    start = world.info().starts[0]
+    local = inverse(start)
+    return (np.array([compose(local, x) for x in truth]),
+            points_to_world(local, world.info().landmarks), start)
+
+
+def test_jacobian_matches_finite_differences() -> None:
+    world, data, _ = _run(12)
+    prob = problem(data, FilterParams.from_config(world.agent_config(1)))
+    rng = np.random.default_rng(0)
+    X = np.cumsum(rng.normal(0.0, 0.5, (prob.poses, 3)), axis=0)
+    M = rng.uniform(-20.0, 40.0, (prob.ids.size, 2))
+    _, J = residuals(prob, X, M)
+    assert J is not None
+    v, h = np.concatenate([X.ravel(), M.ravel()]), 1e-6
+    cut = X.size
+    numeric = np.empty(J.shape)
+    for i in range(v.size):
+        e = np.zeros(v.size)
+        e[i] = h
+        hi, _ = residuals(prob, (v + e)[:cut].reshape(-1, 3), (v + e)[cut:].reshape(-1, 2),
+                          jacobian=False)
+        lo, _ = residuals(prob, (v - e)[:cut].reshape(-1, 3), (v - e)[cut:].reshape(-1, 2),
+                          jacobian=False)
+        numeric[:, i] = (hi - lo) / (2 * h)
+    np.testing.assert_allclose(J.toarray(), numeric, rtol=1e-5, atol=1e-5)
+
+
+def test_terms_of_a_run() -> None:
+    world, data, truth = _run(20)
+    prob = problem(data, FilterParams.from_config(world.agent_config(1)))
+    # The first timestep has no controls: it is the origin, and its observations are
+    # made from there; each later timestep has a pose of its own.
+    assert data[0].dts.size == 0
+    assert prob.pose_of.tolist() == list(range(-1, 19))
+    assert (prob.obs_v[:len(data[0].obs)] == -1).all()
+    # Nothing is left out here but observations nearer than MIN_RANGE.
+    seen = np.concatenate([s.obs[:, 0] for s in data])
+    assert prob.obs.shape[0] == int((seen >= MIN_RANGE).sum()) > 0
+    # The true poses and landmarks fit the terms about as the noise says.
+    poses, landmarks, _ = _in_own_frame(world, truth)
+    X, M = initial_guess(prob, poses, landmarks)
+    res, _ = residuals(prob, X, M, jacobian=False)
+    assert res.size == prob.residual_count(prob.poses)
+    assert 0.6 < float(res @ res) / res.size < 1.4
+
+
+def test_a_landmark_driven_over_is_left_out() -> None:
+    world, data, _ = _run(3)
+    near = data[1]
+    obs = near.obs.copy()
+    obs[0, 0] = 0.5 * MIN_RANGE
+    prob = problem([data[0], replace(near, obs=obs), data[2]],
+                   FilterParams.from_config(world.agent_config(1)))
+    kept = prob.obs[prob.obs_v == 0]
+    assert kept.shape[0] == near.obs.shape[0] - 1
+    assert (kept[:, 0] >= MIN_RANGE).all()
+
+
+def test_unknown_association_is_refused() -> None:
+    sc = parse_scenario(scenario_text(robots=1, steps=3, method="single"), "u.toml")
+    world = World(sc, "t")
+    data = [ws.sensor[1] for ws in iter(world.step, None)]
+    with pytest.raises(ValueError, match="known association"):
+        problem(data, FilterParams.from_config(world.agent_config(1)))
+
+
+def test_recovers_the_truth_with_a_precise_sensor() -> None:
+    """Sensor noise 2 cm / 0.1 deg: the smoothed map and trajectory, from dead
+    reckoning alone, lie within centimetres of the truth."""
+    world, data, truth = _run(120, extra="[sensor]\nsigma_range = 0.02\n"
+                                         "sigma_bearing_deg = 0.1")
+    prob = problem(data, FilterParams.from_config(world.agent_config(1)))
+    out = smooth(prob)
+    poses, landmarks, _ = _in_own_frame(world, truth)
+    assert np.abs(out.landmarks - landmarks[out.ids]).max() < 0.05
+    assert np.hypot(*(out.poses[:, :2] - poses[:, :2]).T).max() < 0.05
+    assert 0.6 < out.cost_per_residual < 1.4
+
+
+def test_finds_a_more_probable_answer_than_the_truth() -> None:
+    """At the paper's noise the answer costs less than the truth does (it minimises the
+    cost the truth is one point of), whichever of the two starts it came from, and its
+    map is within a metre of the truth."""
+    world, data, truth = _run(150, seed=2)
+    prob = problem(data, FilterParams.from_config(world.agent_config(1)))
+    poses, landmarks, start = _in_own_frame(world, truth)
+    at_truth = initial_guess(prob, poses, landmarks)
+    res, _ = residuals(prob, *at_truth, jacobian=False)
+    truth_cost = float(res @ res) / res.size
+    for out in (smooth(prob), smooth(prob, at_truth)):
+        assert out.cost_per_residual < truth_cost
+        err = map_metrics(points_to_world(start, out.landmarks), world.info().landmarks,
+                          5.0).mean_error
+        assert err < 1.0
+
+
+def test_solve_leaves_unseen_landmarks_alone() -> None:
+    world, data, truth = _run(40)
+    prob = problem(data, FilterParams.from_config(world.agent_config(1)))
+    poses, landmarks, _ = _in_own_frame(world, truth)
+    X, M = initial_guess(prob, poses, landmarks)
+    few = 5
+    unseen = ~np.isin(np.arange(prob.ids.size), prob.obs_l[prob.obs_v < few])
+    assert unseen.any()
+    _, M2, _ = solve(prob, X[:few], M)
+    np.testing.assert_array_equal(M2[unseen], M[unseen])
+    assert not np.array_equal(M2[~unseen], M[~unseen])
