@@ -11,7 +11,15 @@ import pytest
 from agents.fastslam import FilterParams
 from agents.se2 import compose, inverse
 from cslam.metrics import map_metrics, points_to_world
-from cslam.smoother import MIN_RANGE, initial_guess, problem, residuals, smooth, solve
+from cslam.smoother import (
+    MIN_RANGE_SIGMAS,
+    initial_guess,
+    joint_problem,
+    problem,
+    residuals,
+    smooth,
+    solve,
+)
 from tests.factories import scenario_text
 from world.scenario import parse_scenario
 from world.simulation import World
@@ -37,9 +45,36 @@ def _in_own_frame(world: World, truth: np.ndarray) -> tuple[np.ndarray, np.ndarr
             points_to_world(local, world.info().landmarks), start)
 
 
-def test_jacobian_matches_finite_differences() -> None:
-    world, data, _ = _run(12)
-    prob = problem(data, FilterParams.from_config(world.agent_config(1)))
+def _two_robots(steps: int) -> tuple[World, dict[int, list], dict[int, np.ndarray]]:
+    """Both robots' data of a small known-association run (they meet head-on at once,
+    detecting each other), and their true poses (T, 3)."""
+    sc = parse_scenario(scenario_text(robots=2, steps=steps, method="single",
+                                      association="known"), "two.toml")
+    world = World(sc, "t")
+    data: dict[int, list] = {1: [], 2: []}
+    truth: dict[int, list] = {1: [], 2: []}
+    while (ws := world.step()) is not None:
+        for i, k in enumerate((1, 2)):
+            data[k].append(ws.sensor[k])
+            truth[k].append(ws.truth.poses[i].copy())
+    return world, data, {k: np.array(v) for k, v in truth.items()}
+
+
+def _det_sigma(world: World) -> np.ndarray:
+    cfg = world.agent_config(1)
+    return np.array([cfg.detect_sigma_range, cfg.detect_sigma_bearing,
+                     cfg.detect_sigma_heading])
+
+
+@pytest.mark.parametrize("robots", [1, 2])
+def test_jacobian_matches_finite_differences(robots: int) -> None:
+    world, data, _ = _two_robots(12)
+    params = FilterParams.from_config(world.agent_config(1))
+    if robots == 1:
+        prob, _ = problem(data[1], params)
+    else:
+        prob, _ = joint_problem(data, params, _det_sigma(world))
+        assert prob.det.shape[0] > 0  # detections take part
     rng = np.random.default_rng(0)
     X = np.cumsum(rng.normal(0.0, 0.5, (prob.poses, 3)), axis=0)
     M = rng.uniform(-20.0, 40.0, (prob.ids.size, 2))
@@ -61,18 +96,19 @@ def test_jacobian_matches_finite_differences() -> None:
 
 def test_terms_of_a_run() -> None:
     world, data, truth = _run(20)
-    prob = problem(data, FilterParams.from_config(world.agent_config(1)))
+    prob, pose_of = problem(data, FilterParams.from_config(world.agent_config(1)))
     # The first timestep has no controls: it is the origin, and its observations are
     # made from there; each later timestep has a pose of its own.
     assert data[0].dts.size == 0
-    assert prob.pose_of.tolist() == list(range(-1, 19))
+    assert pose_of.tolist() == list(range(-1, 19))
+    assert prob.prev.tolist() == list(range(-1, 18))
     assert (prob.obs_v[:len(data[0].obs)] == -1).all()
-    # Nothing is left out here but observations nearer than MIN_RANGE.
+    # Nothing is left out here but observations within MIN_RANGE_SIGMAS of zero.
     seen = np.concatenate([s.obs[:, 0] for s in data])
-    assert prob.obs.shape[0] == int((seen >= MIN_RANGE).sum()) > 0
+    assert prob.obs.shape[0] == int((seen >= MIN_RANGE_SIGMAS * 1.0).sum()) > 0
     # The true poses and landmarks fit the terms about as the noise says.
     poses, landmarks, _ = _in_own_frame(world, truth)
-    X, M = initial_guess(prob, poses, landmarks)
+    X, M = initial_guess(prob, {1: pose_of}, {1: poses}, landmarks)
     res, _ = residuals(prob, X, M, jacobian=False)
     assert res.size == prob.residual_count(prob.poses)
     assert 0.6 < float(res @ res) / res.size < 1.4
@@ -82,12 +118,12 @@ def test_a_landmark_driven_over_is_left_out() -> None:
     world, data, _ = _run(3)
     near = data[1]
     obs = near.obs.copy()
-    obs[0, 0] = 0.5 * MIN_RANGE
-    prob = problem([data[0], replace(near, obs=obs), data[2]],
-                   FilterParams.from_config(world.agent_config(1)))
+    obs[0, 0] = 0.5 * MIN_RANGE_SIGMAS  # the sensor's range sigma is 1 m
+    prob, _ = problem([data[0], replace(near, obs=obs), data[2]],
+                      FilterParams.from_config(world.agent_config(1)))
     kept = prob.obs[prob.obs_v == 0]
     assert kept.shape[0] == near.obs.shape[0] - 1
-    assert (kept[:, 0] >= MIN_RANGE).all()
+    assert (kept[:, 0] >= MIN_RANGE_SIGMAS).all()
 
 
 def test_unknown_association_is_refused() -> None:
@@ -103,11 +139,11 @@ def test_recovers_the_truth_with_a_precise_sensor() -> None:
     reckoning alone, lie within centimetres of the truth."""
     world, data, truth = _run(120, extra="[sensor]\nsigma_range = 0.02\n"
                                          "sigma_bearing_deg = 0.1")
-    prob = problem(data, FilterParams.from_config(world.agent_config(1)))
+    prob, pose_of = problem(data, FilterParams.from_config(world.agent_config(1)))
     out = smooth(prob)
     poses, landmarks, _ = _in_own_frame(world, truth)
     assert np.abs(out.landmarks - landmarks[out.ids]).max() < 0.05
-    assert np.hypot(*(out.poses[:, :2] - poses[:, :2]).T).max() < 0.05
+    assert np.hypot(*(out.at(pose_of)[:, :2] - poses[:, :2]).T).max() < 0.05
     assert 0.6 < out.cost_per_residual < 1.4
 
 
@@ -116,9 +152,9 @@ def test_finds_a_more_probable_answer_than_the_truth() -> None:
     cost the truth is one point of), whichever of the two starts it came from, and its
     map is within a metre of the truth."""
     world, data, truth = _run(150, seed=2)
-    prob = problem(data, FilterParams.from_config(world.agent_config(1)))
+    prob, pose_of = problem(data, FilterParams.from_config(world.agent_config(1)))
     poses, landmarks, start = _in_own_frame(world, truth)
-    at_truth = initial_guess(prob, poses, landmarks)
+    at_truth = initial_guess(prob, {1: pose_of}, {1: poses}, landmarks)
     res, _ = residuals(prob, *at_truth, jacobian=False)
     truth_cost = float(res @ res) / res.size
     for out in (smooth(prob), smooth(prob, at_truth)):
@@ -130,12 +166,42 @@ def test_finds_a_more_probable_answer_than_the_truth() -> None:
 
 def test_solve_leaves_unseen_landmarks_alone() -> None:
     world, data, truth = _run(40)
-    prob = problem(data, FilterParams.from_config(world.agent_config(1)))
+    prob, pose_of = problem(data, FilterParams.from_config(world.agent_config(1)))
     poses, landmarks, _ = _in_own_frame(world, truth)
-    X, M = initial_guess(prob, poses, landmarks)
+    X, M = initial_guess(prob, {1: pose_of}, {1: poses}, landmarks)
     few = 5
     unseen = ~np.isin(np.arange(prob.ids.size), prob.obs_l[prob.obs_v < few])
     assert unseen.any()
     _, M2, _ = solve(prob, X[:few], M)
     np.testing.assert_array_equal(M2[unseen], M[unseen])
     assert not np.array_equal(M2[~unseen], M[~unseen])
+
+
+def test_the_group_in_the_first_robots_frame() -> None:
+    """Two robots that detect each other: one problem in robot 1's frame, robot 2's
+    start a free pose; smoothed from the truth it costs less than the truth, the map and
+    both trajectories stay close to it, and robot 2's start is found."""
+    world, data, truth = _two_robots(80)
+    prob, pose_of = joint_problem(data, FilterParams.from_config(world.agent_config(1)),
+                                  _det_sigma(world))
+    # robot 1 starts at the origin; robot 2 at a free start pose, which its first
+    # timestep (without controls) shares, and which has no term of its own
+    assert pose_of[1][0] == -1
+    start_2 = pose_of[2][0]
+    assert prob.prev[start_2 + 1] == start_2 and not prob.odometry_w[start_2].any()
+    info = world.info()
+    local = inverse(info.starts[0])
+    poses = {k: np.array([compose(local, x) for x in truth[k]]) for k in (1, 2)}
+    start = initial_guess(prob, pose_of, poses, points_to_world(local, info.landmarks))
+    res, _ = residuals(prob, *start, jacobian=False)
+    out = smooth(prob, start)
+    assert out.cost_per_residual < float(res @ res) / prob.residual_count(prob.poses)
+    assert 0.6 < out.cost_per_residual < 1.4
+    err = map_metrics(points_to_world(info.starts[0], out.landmarks), info.landmarks,
+                      5.0).mean_error
+    assert err < 1.0
+    for k in (1, 2):
+        assert np.hypot(*(out.at(pose_of[k])[:, :2] - poses[k][:, :2]).T).max() < 1.0
+    assert np.hypot(*(out.poses[start_2, :2] - poses[2][0, :2])) < 0.5
+    with pytest.raises(ValueError, match="free start pose"):
+        smooth(prob)
