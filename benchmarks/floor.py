@@ -8,18 +8,19 @@ its own data go to the smoother, and the same run goes through ``cslam sim --met
 single`` (FastSLAM 1.0, the paper's filter). The group: every robot's data and their
 detections of each other go to the smoother as one problem in the first robot's frame,
 beside ``cslam sim --method posterior`` (20 iterations), whose robots all end in that
-frame. Both are judged as DESIGN.md section 6 says: a map mapped into the world with the
-true start of the robot whose frame it is in, matched to the true landmarks (map error
-(40), and aligned: after the best rigid fit), and the ATE. The table gives means over
-robots (FastSLAM, and the smoother alone) or over seeds (the group's one map) with their
-95% t-interval; ``cost/res`` is the smoother's final cost per residual (about 1 when its
-models fit the data).
+frame, their figures averaged per seed (they share one map). All are judged as DESIGN.md
+section 6 says: a map mapped into the world with the true start of the robot whose
+frame it is in, matched to the true landmarks (map error (40), and aligned: after the
+best rigid fit), and the ATE; the smoother's map also by true id, plain and after the
+best rigid fit (a turned map's landmarks can fall out of the matching's gate or pair
+with the wrong true ones). The table gives means over the robots' runs (alone) or over
+the seeds (the group) with their 95% t-interval, and the smoother's final cost per
+degree of freedom (about 1 when its models fit the data).
 
-A robot alone is smoothed twice, from dead reckoning and from the truth, and keeps the
-answer of lower cost: the cost has more than one minimum, and the truth is only a start
-(the answer is still the data's most probable one found; the choice is by cost). The
-group is smoothed from the truth only (dead reckoning cannot place the other robots'
-starts), so its figure is that of the minimum nearest the truth.
+A robot alone is smoothed from dead reckoning; it is smoothed from the truth too, and
+the table says how often that found a more probable answer. The group is smoothed from
+the truth (dead reckoning cannot place the other robots' starts), so its figures are
+those of the least-squares minimum nearest the truth.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from agents.fastslam import FilterParams
-from agents.se2 import compose, inverse
+from agents.frames import procrustes
+from agents.se2 import compose, inverse, transform_points
 from cslam.compare import interval, parse_seeds
 from cslam.metrics import (
     aligned_map_error,
@@ -58,11 +60,13 @@ from protocol.messages import SensorData, WorldInfo
 from world.scenario import load_scenario
 from world.simulation import World
 
+SAME_COST = 1e-6  # two answers whose costs differ by less than this share are one
+
 
 @dataclass
 class Run:
     """One simulated run: its world description, each robot's data and true poses
-    (T, 3), and the filter's parameters."""
+    (T, 3), the filter's parameters and the detection noise (3,)."""
 
     info: WorldInfo
     data: dict[int, list[SensorData]]
@@ -91,15 +95,21 @@ def simulated(scenario_name: str, seed: int) -> Run:
 def _judged(run: Run, frame_of: int, out: Smoothed, pose_of: dict[int, np.ndarray]
             ) -> dict[str, float]:
     """Map error, aligned map error and ATE (mean over the robots) of an answer in the
-    frame of robot ``frame_of``."""
+    frame of robot ``frame_of``; and the map error by true id, plain and after the best
+    rigid fit (the gated matching of (40) can pair a turned map's landmarks with the
+    wrong true ones, or leave them out)."""
     info = run.info
     start = info.starts[list(info.robot_ids).index(frame_of)]
     lm = points_to_world(start, out.landmarks)
     ate = [ate_rmse(position_error(se2_to_world(start, out.at(of)), run.truth[k]))
            for k, of in pose_of.items()]
+    truth = info.landmarks[out.ids]
+    fitted = transform_points(procrustes(truth, lm), lm)
     return {"map_error": map_metrics(lm, info.landmarks, info.match_gate).mean_error,
             "aligned": aligned_map_error(lm, info.landmarks, info.match_gate),
-            "ate": float(np.mean(ate)), "cost_per_residual": out.cost_per_residual}
+            "ate": float(np.mean(ate)), "by_id": float(np.hypot(*(lm - truth).T).mean()),
+            "aligned_by_id": float(np.hypot(*(fitted - truth).T).mean()),
+            "cost_per_dof": out.cost_per_dof}
 
 
 def _truth_start(run: Run, frame_of: int, prob: Problem, pose_of: dict[int, np.ndarray]
@@ -111,15 +121,19 @@ def _truth_start(run: Run, frame_of: int, prob: Problem, pose_of: dict[int, np.n
 
 
 def alone(run: Run) -> list[dict[str, float]]:
-    """Each robot's own data, smoothed from two starts; the answer of lower cost."""
+    """Each robot's own data, smoothed from dead reckoning; and from the truth, to see
+    whether that finds a more probable answer (``truth_start_lower``: by more than
+    ``SAME_COST`` of the cost)."""
     rows = []
     for k, seq in run.data.items():
         t0 = time.perf_counter()
         prob, of = problem(seq, run.params)
-        tries = [smooth(prob), smooth(prob, _truth_start(run, k, prob, {k: of}))]
-        out = min(tries, key=lambda s: s.cost_per_residual)
-        rows.append({**_judged(run, k, out, {k: of}), "seconds": time.perf_counter() - t0,
-                     "truth_start_won": float(out is tries[1])})
+        out = smooth(prob)
+        seconds = time.perf_counter() - t0
+        other = smooth(prob, _truth_start(run, k, prob, {k: of}))
+        rows.append({**_judged(run, k, out, {k: of}), "seconds": seconds,
+                     "truth_start_lower": float(other.cost_per_dof
+                                                < (1 - SAME_COST) * out.cost_per_dof)})
     return rows
 
 
@@ -143,8 +157,15 @@ def fastslam(scenario_name: str, seed: int, method: str, particles: int
              "ate": r["ate_rmse_m"]} for _, r in sorted(summary["robots"].items())]
 
 
+def _mean_row(rows: list[dict[str, float]]) -> dict[str, float]:
+    """The robots' figures averaged: a group's robots share one map, so one row."""
+    return {key: float(np.mean([r[key] for r in rows])) for key in rows[0]}
+
+
 def _cell(values: list[float]) -> str:
     mean, half, n = interval(values)
+    if n == 0:
+        return "-"
     return f"{mean:.2f} ± {half:.2f}" if n > 1 else f"{mean:.2f}"
 
 
@@ -160,32 +181,38 @@ def main() -> None:
         run = simulated(args.scenario, seed)
         new = {"single": fastslam(args.scenario, seed, "single", args.particles),
                "alone": alone(run),
-               "posterior": fastslam(args.scenario, seed, "posterior", args.particles),
+               "posterior": [_mean_row(fastslam(args.scenario, seed, "posterior",
+                                                args.particles))],
                "group": [group(run)]}
         for key, found in new.items():
             rows[key] += found
         print(f"seed {seed}: map error, alone: smoother "
               + " ".join(f"{r['map_error']:.2f}" for r in new["alone"])
               + ", FastSLAM " + " ".join(f"{r['map_error']:.2f}" for r in new["single"])
-              + f"; group: smoother {new['group'][0]['map_error']:.2f}, posterior "
-              + " ".join(f"{r['map_error']:.2f}" for r in new["posterior"]),
+              + f"; group: smoother {new['group'][0]['map_error']:.2f} "
+              f"(by id {new['group'][0]['by_id']:.2f}), posterior "
+              f"{new['posterior'][0]['map_error']:.2f}",
               file=sys.stderr, flush=True)
-    print(f"\n{args.scenario}, known association, seeds {args.seeds}: mean ± 95% interval")
-    print(f"{'':44s} {'map error (m)':>14s} {'aligned (m)':>14s} {'ATE (m)':>14s}")
+    print(f"\n{args.scenario}, known association, seeds {args.seeds}: mean ± 95% interval "
+          "over the robots' runs (alone) or the seeds (the group)")
+    columns = ("map_error", "aligned", "ate", "by_id", "aligned_by_id")
+    print(f"{'':44s} " + " ".join(f"{c:>14s}" for c in
+                                  ("map error (m)", "aligned (m)", "ATE (m)", "by id (m)",
+                                   "aligned by id")))
     for name, key in ((f"each robot alone: FastSLAM 1.0 ({args.particles} p)", "single"),
                       ("each robot alone: batch smoother", "alone"),
                       (f"the group: posterior, 20 it. ({args.particles} p)", "posterior"),
                       ("the group: batch smoother", "group")):
-        print(f"{name:44s} " + " ".join(f"{_cell([r[m] for r in rows[key]]):>14s}"
-                                         for m in ("map_error", "aligned", "ate")))
+        print(f"{name:44s} " + " ".join(
+            f"{_cell([r[m] for r in rows[key] if m in r]):>14s}" for m in columns))
     solo = rows["alone"]
-    print(f"smoother: cost/res median alone "
-          f"{statistics.median(r['cost_per_residual'] for r in solo):.2f}, group "
-          f"{statistics.median(r['cost_per_residual'] for r in rows['group']):.2f}; "
+    print(f"smoother: cost per degree of freedom, median alone "
+          f"{statistics.median(r['cost_per_dof'] for r in solo):.3f}, group "
+          f"{statistics.median(r['cost_per_dof'] for r in rows['group']):.3f}; "
           f"{statistics.median(r['seconds'] for r in solo):.1f} s per robot alone, "
           f"{statistics.median(r['seconds'] for r in rows['group']):.1f} s per group; "
-          f"alone, the start at the truth lower in "
-          f"{sum(r['truth_start_won'] for r in solo):.0f} of {len(solo)}")
+          f"alone, a start at the truth found a more probable answer in "
+          f"{sum(r['truth_start_lower'] for r in solo):.0f} of {len(solo)} runs")
 
 
 if __name__ == "__main__":

@@ -16,10 +16,8 @@ is range, bearing and relative heading of another robot with the detector's nois
 Gauss-Newton with Levenberg-Marquardt damping on the sparse normal equations, from a
 given start or from dead reckoning, a window of poses at a time.
 
-The cost has more than one minimum on long runs: starts may end in different ones, and
-the lower cost is the better answer (``benchmarks/floor.py`` tries two).
-
-Shapes: T timesteps, V poses (V <= T), Z observations, L landmarks seen.
+Shapes: T timesteps, V poses (one per timestep with controls, and a start pose for
+each robot but the first), Z observations, L landmarks seen, D detections.
 """
 
 from __future__ import annotations
@@ -38,6 +36,7 @@ from protocol.messages import SensorData
 WINDOW = 40  # poses added to the trajectory between two solves
 MAX_ROUNDS = 100  # Gauss-Newton rounds per solve
 TOLERANCE = 1e-9  # a solve ends when the cost falls by less than this share
+MAX_DAMPING = 1e8  # ... or when a step this damped does not lower it
 # Observations and detections within this many range sigmas of zero are left out: the
 # simulator folds a negative noisy range over (turning the bearing by pi), and at such
 # ranges the bearing swings with every centimetre; neither fits a Gaussian model.
@@ -82,7 +81,7 @@ class Problem:
 
     def residual_count(self, poses: int) -> int:
         """The number of residuals that constrain anything and involve only the first
-        ``poses`` poses."""
+        ``poses`` poses (a free start pose's three zero rows do not count)."""
         odo = int((self.odometry_w[:poses] != 0).any(axis=(1, 2)).sum())
         dets = (self.det_a < poses) & (self.det_b < poses)
         return (3 * odo + 2 * int((self.obs_v < poses).sum())
@@ -118,15 +117,16 @@ def problem(seq: Sequence[SensorData], p: FilterParams) -> tuple[Problem, np.nda
     ->  the problem, and the pose of each timestep (T,) (-1: the origin)
     Raises ``ValueError`` unless every observation names its landmark (known
     association)."""
-    prob, pose_of = joint_problem({0: list(seq)}, p, np.ones(3))
+    prob, pose_of = joint_problem({0: list(seq)}, p, None)
     return prob, pose_of[0]
 
 
 def joint_problem(seqs: dict[int, list[SensorData]], p: FilterParams,
-                  det_sigma: np.ndarray) -> tuple[Problem, dict[int, np.ndarray]]:
+                  det_sigma: np.ndarray | None) -> tuple[Problem, dict[int, np.ndarray]]:
     """The data of several robots, the same timesteps each, as one problem in the frame
     of the lowest id: its chain starts at the origin, each other's at a free start pose;
-    their detections of each other join them. ``det_sigma`` (3,): detection noise.
+    their detections of each other join them. ``det_sigma`` (3,): detection noise
+    (None: detections left out).
 
     ->  the problem, and each robot's pose of each timestep (T,) (-1: the origin)
     Raises ``ValueError`` unless every observation names its landmark."""
@@ -163,7 +163,7 @@ def joint_problem(seqs: dict[int, list[SensorData]], p: FilterParams,
     ids, obs_l = np.unique(ids_a[far], return_inverse=True)
 
     det_a, det_b, det, det_w = [], [], [], []
-    for k in robots:
+    for k in robots if det_sigma is not None else ():
         for t, s in enumerate(seqs[k]):
             for j, other in enumerate(s.det_ids.tolist()):
                 if other in pose_of and s.det[j, 0] >= MIN_RANGE_SIGMAS * det_sigma[0]:
@@ -175,7 +175,7 @@ def joint_problem(seqs: dict[int, list[SensorData]], p: FilterParams,
     return Problem(
         odometry=np.concatenate(odo).reshape(-1, 3),
         odometry_w=np.concatenate(w).reshape(-1, 3, 3),
-        prev=np.concatenate(prev).astype(np.int64) if prev else np.zeros(0, np.int64),
+        prev=np.concatenate(prev).astype(np.int64),
         obs_v=obs_v_a[far].astype(np.int64), obs_l=obs_l.astype(np.int64),
         obs=obs_a[far], sigma=np.sqrt(np.diag(p.R)), ids=ids,
         det_a=np.array(det_a, dtype=np.int64), det_b=np.array(det_b, dtype=np.int64),
@@ -289,28 +289,36 @@ def residuals(prob: Problem, X: np.ndarray, M: np.ndarray, jacobian: bool = True
 def solve(prob: Problem, X: np.ndarray, M: np.ndarray, rounds: int = MAX_ROUNDS
           ) -> tuple[np.ndarray, np.ndarray, float]:
     """Levenberg-Marquardt from (X, M) over the first ``len(X)`` poses; only the
-    landmarks observed from them move.  ->  X (V', 3), M (L, 2), the final cost."""
+    landmarks observed from them move. It ends when a step lowers the cost by less than
+    ``TOLERANCE`` of it, when no step lowers it at all, or after ``rounds`` steps tried.
+    ->  X (V', 3), M (L, 2), the final cost."""
     res, J = residuals(prob, X, M)
     cost = float(res @ res)
     lam = 1e-4
+    H, g = None, None
     for _ in range(rounds):
-        assert J is not None
-        H = (J.T @ J).tocsc()
-        diag = H.diagonal()
-        unseen = diag == 0.0  # landmarks not observed yet: held where they are
-        step = spsolve(H + sp.diags(lam * diag + unseen), -(J.T @ res))
+        if H is None:
+            assert J is not None
+            H = (J.T @ J).tocsc()
+            g = J.T @ res
+            diag = H.diagonal()
+            unseen = diag == 0.0  # landmarks not observed yet: held where they are
+        step = spsolve(H + sp.diags(lam * diag + unseen), -g)
         X_new = X + step[:3 * len(X)].reshape(-1, 3)
         X_new[:, 2] = wrap_angle(X_new[:, 2])
         M_new = M + step[3 * len(X):].reshape(-1, 2)
         res_new, _ = residuals(prob, X_new, M_new, jacobian=False)
-        cost_new = float(res_new @ res_new)
+        cost_new = float(res_new @ res_new)  # NaN for a singular system: not taken
         if cost_new < cost:
             converged = cost - cost_new < TOLERANCE * cost
             X, M, cost = X_new, M_new, cost_new
             if converged:
                 break
             res, J = residuals(prob, X, M)
+            H = None
             lam = max(lam / 4.0, 1e-12)
+        elif lam > MAX_DAMPING:
+            break  # not even a tiny step lowers the cost: a minimum
         else:
             lam *= 8.0
     return X, M, cost
@@ -352,21 +360,23 @@ def initial_guess(prob: Problem, pose_of: dict[int, np.ndarray],
     for k, of in pose_of.items():
         X[of[of >= 0]] = poses[k][of >= 0]
     for v in np.flatnonzero(np.isnan(X[:, 0])):
-        after = np.flatnonzero(prob.prev == v)[0]
-        X[v] = compose(X[after], inverse(prob.odometry[after]))
+        after = np.flatnonzero(prob.prev == v)
+        if not after.size:
+            raise ValueError(f"pose {v} is in no timestep and starts no chain")
+        X[v] = compose(X[after[0]], inverse(prob.odometry[after[0]]))
     return X, landmarks[prob.ids].copy()
 
 
 @dataclass(frozen=True, slots=True)
 class Smoothed:
     """The smoother's answer, in the problem's frame: the poses (V, 3), the landmarks
-    (L, 2) with their true ids (L,), and the final cost over the number of residuals
-    (about 1 when the models fit the data)."""
+    (L, 2) with their true ids (L,), and the final cost per degree of freedom (residuals
+    less variables: about 1 where the models fit the data)."""
 
     poses: np.ndarray
     landmarks: np.ndarray
     ids: np.ndarray
-    cost_per_residual: float
+    cost_per_dof: float
 
     def at(self, pose_of: np.ndarray) -> np.ndarray:
         """The pose of each timestep (T, 3) of the robot whose ``pose_of`` this is."""
@@ -385,9 +395,9 @@ def smooth(prob: Problem, start: tuple[np.ndarray, np.ndarray] | None = None,
             raise ValueError("dead reckoning cannot place a free start pose: give a start")
         X, M = np.zeros((0, 3)), np.zeros((prob.ids.size, 2))
         known = np.zeros(prob.ids.size, dtype=bool)
-        for end in range(window, prob.poses + window, window):
-            X = _dead_reckoning(prob, X, range(len(X), min(end, prob.poses)))
+        for end in [*range(window, prob.poses, window), prob.poses]:
+            X = _dead_reckoning(prob, X, range(len(X), end))
             _first_sightings(prob, X, M, known)
             X, M, cost = solve(prob, X, M)
-    return Smoothed(poses=X, landmarks=M, ids=prob.ids,
-                    cost_per_residual=cost / max(prob.residual_count(prob.poses), 1))
+    dof = prob.residual_count(prob.poses) - X.size - M.size
+    return Smoothed(poses=X, landmarks=M, ids=prob.ids, cost_per_dof=cost / max(dof, 1))

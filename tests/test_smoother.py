@@ -1,5 +1,5 @@
 """The batch smoother (cslam/smoother.py): its Jacobian, its terms, and that it finds
-the most probable trajectory and map of a run."""
+the most probable trajectories and map of a run, for one robot and for a group."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from agents.se2 import compose, inverse
 from cslam.metrics import map_metrics, points_to_world
 from cslam.smoother import (
     MIN_RANGE_SIGMAS,
+    _dead_reckoning,
     initial_guess,
     joint_problem,
     problem,
@@ -20,12 +21,15 @@ from cslam.smoother import (
     smooth,
     solve,
 )
+from protocol.messages import SensorData
 from tests.factories import scenario_text
 from world.scenario import parse_scenario
+from world.sensors import robot_detections
 from world.simulation import World
 
 
-def _run(steps: int, seed: int = 1, extra: str = "") -> tuple[World, list, np.ndarray]:
+def _run(steps: int, seed: int = 1, extra: str = ""
+         ) -> tuple[World, list[SensorData], np.ndarray]:
     """One robot's data of a small known-association run, and its true poses (T, 3)."""
     sc = parse_scenario(scenario_text(robots=1, steps=steps, seed=seed, method="single",
                                       association="known", extra=extra), "s.toml")
@@ -45,14 +49,15 @@ def _in_own_frame(world: World, truth: np.ndarray) -> tuple[np.ndarray, np.ndarr
             points_to_world(local, world.info().landmarks), start)
 
 
-def _two_robots(steps: int) -> tuple[World, dict[int, list], dict[int, np.ndarray]]:
+def _two_robots(steps: int
+                ) -> tuple[World, dict[int, list[SensorData]], dict[int, np.ndarray]]:
     """Both robots' data of a small known-association run (they meet head-on at once,
     detecting each other), and their true poses (T, 3)."""
     sc = parse_scenario(scenario_text(robots=2, steps=steps, method="single",
                                       association="known"), "two.toml")
     world = World(sc, "t")
-    data: dict[int, list] = {1: [], 2: []}
-    truth: dict[int, list] = {1: [], 2: []}
+    data: dict[int, list[SensorData]] = {1: [], 2: []}
+    truth: dict[int, list[np.ndarray]] = {1: [], 2: []}
     while (ws := world.step()) is not None:
         for i, k in enumerate((1, 2)):
             data[k].append(ws.sensor[k])
@@ -144,24 +149,24 @@ def test_recovers_the_truth_with_a_precise_sensor() -> None:
     poses, landmarks, _ = _in_own_frame(world, truth)
     assert np.abs(out.landmarks - landmarks[out.ids]).max() < 0.05
     assert np.hypot(*(out.at(pose_of)[:, :2] - poses[:, :2]).T).max() < 0.05
-    assert 0.6 < out.cost_per_residual < 1.4
+    assert 0.85 < out.cost_per_dof < 1.15
 
 
-def test_finds_a_more_probable_answer_than_the_truth() -> None:
-    """At the paper's noise the answer costs less than the truth does (it minimises the
-    cost the truth is one point of), whichever of the two starts it came from, and its
-    map is within a metre of the truth."""
+def test_dead_reckoning_and_the_truth_lead_to_the_same_answer() -> None:
+    """At the paper's noise, the answer built up from dead reckoning is the one a start
+    at the truth finds; it fits the data as the noise says, and its map is within a
+    metre of the truth."""
     world, data, truth = _run(150, seed=2)
     prob, pose_of = problem(data, FilterParams.from_config(world.agent_config(1)))
     poses, landmarks, start = _in_own_frame(world, truth)
-    at_truth = initial_guess(prob, {1: pose_of}, {1: poses}, landmarks)
-    res, _ = residuals(prob, *at_truth, jacobian=False)
-    truth_cost = float(res @ res) / res.size
-    for out in (smooth(prob), smooth(prob, at_truth)):
-        assert out.cost_per_residual < truth_cost
-        err = map_metrics(points_to_world(start, out.landmarks), world.info().landmarks,
-                          5.0).mean_error
-        assert err < 1.0
+    built = smooth(prob)
+    found = smooth(prob, initial_guess(prob, {1: pose_of}, {1: poses}, landmarks))
+    assert built.cost_per_dof == pytest.approx(found.cost_per_dof, rel=1e-6)
+    assert np.abs(built.poses - found.poses).max() < 0.01
+    assert 0.85 < built.cost_per_dof < 1.15
+    err = map_metrics(points_to_world(start, built.landmarks), world.info().landmarks,
+                      5.0).mean_error
+    assert err < 1.0
 
 
 def test_solve_leaves_unseen_landmarks_alone() -> None:
@@ -194,9 +199,9 @@ def test_the_group_in_the_first_robots_frame() -> None:
     poses = {k: np.array([compose(local, x) for x in truth[k]]) for k in (1, 2)}
     start = initial_guess(prob, pose_of, poses, points_to_world(local, info.landmarks))
     res, _ = residuals(prob, *start, jacobian=False)
+    assert prob.residual_count(prob.poses) == res.size - 3  # not robot 2's start's rows
     out = smooth(prob, start)
-    assert out.cost_per_residual < float(res @ res) / prob.residual_count(prob.poses)
-    assert 0.6 < out.cost_per_residual < 1.4
+    assert 0.85 < out.cost_per_dof < 1.15
     err = map_metrics(points_to_world(info.starts[0], out.landmarks), info.landmarks,
                       5.0).mean_error
     assert err < 1.0
@@ -205,3 +210,87 @@ def test_the_group_in_the_first_robots_frame() -> None:
     assert np.hypot(*(out.poses[start_2, :2] - poses[2][0, :2])) < 0.5
     with pytest.raises(ValueError, match="free start pose"):
         smooth(prob)
+
+
+def test_detections_as_the_world_makes_them() -> None:
+    """At the true poses, noise-free detections (range, bearing, relative heading, as
+    world.sensors makes them) leave no residual, whatever the robots' headings."""
+    world, data, truth = _two_robots(30)
+    prob, pose_of = joint_problem(data, FilterParams.from_config(world.agent_config(1)),
+                                  _det_sigma(world))
+    local = inverse(world.info().starts[0])
+    poses = {k: np.array([compose(local, x) for x in truth[k]]) for k in (1, 2)}
+    rng = np.random.default_rng(1)
+    for k in (1, 2):  # turn the robots, so that no heading relation holds by chance
+        poses[k][:, 2] = rng.uniform(-np.pi, np.pi, len(poses[k]))
+    X, M = initial_guess(prob, pose_of, poses, points_to_world(local, world.info().landmarks))
+    where = {int(v): (k, t) for k in (1, 2) for t, v in enumerate(pose_of[k])}
+    exact = np.array([robot_detections(np.array([X[a], X[b]]), 1e9, 2 * np.pi)[1][0, 1]
+                      for a, b in zip(prob.det_a, prob.det_b, strict=True)])
+    assert prob.det.shape[0] > 5 and all(int(a) in where for a in prob.det_a)
+    res, _ = residuals(replace(prob, det=exact), X, M, jacobian=False)
+    np.testing.assert_allclose(res[-3 * len(exact):], 0.0, atol=1e-9)
+    # and each residual is the measurement's error over its sigma
+    moved = exact.copy()
+    moved[:, 0] += 0.5
+    moved[:, 2] += 0.1
+    res, _ = residuals(replace(prob, det=moved), X, M, jacobian=False)
+    d = res[-3 * len(exact):].reshape(-1, 3)
+    sigma = _det_sigma(world)
+    np.testing.assert_allclose(d[:, 0], 0.5 / sigma[0])
+    np.testing.assert_allclose(d[:, 1], 0.0, atol=1e-9)
+    np.testing.assert_allclose(d[:, 2], 0.1 / sigma[2])
+
+
+def test_near_detections_are_left_out() -> None:
+    world, data, _ = _two_robots(3)
+    sigma = _det_sigma(world)
+    k, t = next((k, t) for k in (1, 2) for t in range(3) if data[k][t].det.shape[0])
+    det = data[k][t].det.copy()
+    det[0, 0] = 0.5 * MIN_RANGE_SIGMAS * sigma[0]
+    spoiled = {**data, k: [*data[k][:t], replace(data[k][t], det=det), *data[k][t + 1:]]}
+    params = FilterParams.from_config(world.agent_config(1))
+    full, _ = joint_problem(data, params, sigma)
+    kept, _ = joint_problem(spoiled, params, sigma)
+    assert kept.det.shape[0] == full.det.shape[0] - 1
+    assert (kept.det[:, 0] >= MIN_RANGE_SIGMAS * sigma[0]).all()
+    assert problem(data[1], params)[0].det.shape[0] == 0  # a robot alone: none
+
+
+def test_a_start_pose_no_timestep_has() -> None:
+    """Without the first timestep (the one without controls), robot 2's start pose is
+    in no timestep: the initial guess puts it where its odometry leads back to, near
+    the true start."""
+    world, data, truth = _two_robots(20)
+    later = {k: v[1:] for k, v in data.items()}
+    prob, pose_of = joint_problem(later, FilterParams.from_config(world.agent_config(1)),
+                                  _det_sigma(world))
+    start_2 = prob.prev[pose_of[2][0]]
+    assert start_2 >= 0 and start_2 not in pose_of[2]
+    local = inverse(world.info().starts[0])
+    poses = {k: np.array([compose(local, x) for x in truth[k][1:]]) for k in (1, 2)}
+    X, _ = initial_guess(prob, pose_of, poses,
+                         points_to_world(local, world.info().landmarks))
+    true_start = compose(local, world.info().starts[1])
+    assert np.hypot(*(X[start_2, :2] - true_start[:2])) < 0.3
+    assert abs(X[start_2, 2] - true_start[2]) < np.deg2rad(5)
+
+
+def test_a_run_without_poses() -> None:
+    world, data, _ = _run(1)
+    prob, pose_of = problem(data, FilterParams.from_config(world.agent_config(1)))
+    assert prob.poses == 0 and pose_of.tolist() == [-1]
+    out = smooth(prob)
+    assert out.landmarks.shape == (prob.ids.size, 2) and np.isfinite(out.landmarks).all()
+
+
+def test_dead_reckoning_follows_the_odometry() -> None:
+    """With nearly noise-free odometry, the poses dead reckoning gives (the start of
+    every window) are the true ones."""
+    world, data, truth = _run(60, extra="[motion]\nsigma_v = 0.001\nsigma_steer_deg = 0.01")
+    prob, pose_of = problem(data, FilterParams.from_config(world.agent_config(1)))
+    X = _dead_reckoning(prob, np.zeros((0, 3)), range(prob.poses))
+    X = _dead_reckoning(prob, X[:30], range(30, prob.poses))  # resumed half-way
+    poses, _, _ = _in_own_frame(world, truth)
+    np.testing.assert_allclose(np.vstack([np.zeros((1, 3)), X])[pose_of + 1], poses,
+                               atol=0.02)
