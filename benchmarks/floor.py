@@ -57,7 +57,7 @@ from cslam.smoother import (
     smooth,
 )
 from protocol.messages import SensorData, WorldInfo
-from world.scenario import load_scenario
+from world.scenario import ScenarioError, load_scenario
 from world.simulation import World
 
 SAME_COST = 1e-6  # two answers whose costs differ by less than this share are one
@@ -162,6 +162,13 @@ def _mean_row(rows: list[dict[str, float]]) -> dict[str, float]:
     return {key: float(np.mean([r[key] for r in rows])) for key in rows[0]}
 
 
+def _seeds(text: str) -> list[int]:
+    try:
+        return parse_seeds(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"{text!r}: {err}") from None
+
+
 def _cell(values: list[float]) -> str:
     mean, half, n = interval(values)
     if n == 0:
@@ -171,13 +178,17 @@ def _cell(values: list[float]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", default="1-10", help="seeds, e.g. 1-10 or 1,3,5")
+    ap.add_argument("--seeds", default="1-10", type=_seeds, help="seeds, e.g. 1-10 or 1,3,5")
     ap.add_argument("--particles", type=int, default=25, help="FastSLAM's particles")
     ap.add_argument("--scenario", default="paper")
     args = ap.parse_args()
+    try:
+        load_scenario(args.scenario).with_overrides(particles=args.particles)
+    except ScenarioError as err:
+        ap.exit(2, f"floor.py: {err}\n")
     rows: dict[str, list[dict[str, float]]] = {"single": [], "alone": [], "posterior": [],
                                                "group": []}
-    for seed in parse_seeds(args.seeds):
+    for seed in args.seeds:
         run = simulated(args.scenario, seed)
         new = {"single": fastslam(args.scenario, seed, "single", args.particles),
                "alone": alone(run),
@@ -193,7 +204,8 @@ def main() -> None:
               f"(by id {new['group'][0]['by_id']:.2f}), posterior "
               f"{new['posterior'][0]['map_error']:.2f}",
               file=sys.stderr, flush=True)
-    print(f"\n{args.scenario}, known association, seeds {args.seeds}: mean ± 95% interval "
+    print(f"\n{args.scenario}, known association, seeds {args.seeds[0]}-{args.seeds[-1]} "
+          f"({len(args.seeds)}): mean ± 95% interval "
           "over the robots' runs (alone) or the seeds (the group)")
     columns = ("map_error", "aligned", "ate", "by_id", "aligned_by_id")
     print(f"{'':44s} " + " ".join(f"{c:>14s}" for c in
