@@ -17,10 +17,10 @@ with the wrong true ones). The table gives means over the robots' runs (alone) o
 the seeds (the group) with their 95% t-interval, and the smoother's final cost per
 degree of freedom (about 1 when its models fit the data).
 
-A robot alone is smoothed from dead reckoning; it is smoothed from the truth too, and
-the table says how often that found a more probable answer. The group is smoothed from
-the truth (dead reckoning cannot place the other robots' starts), so its figures are
-those of the least-squares minimum nearest the truth.
+A robot alone is smoothed from dead reckoning, the group from the robots' own answers
+placed in robot 1's frame by their detections (``smoother.group_start``): neither start
+uses the truth. Both are smoothed from the truth too, and the last line says how often
+that found a more probable answer.
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ from cslam.sim import simulate
 from cslam.smoother import (
     Problem,
     Smoothed,
+    group_start,
     initial_guess,
     joint_problem,
     problem,
@@ -120,11 +121,12 @@ def _truth_start(run: Run, frame_of: int, prob: Problem, pose_of: dict[int, np.n
     return initial_guess(prob, pose_of, poses, points_to_world(local, run.info.landmarks))
 
 
-def alone(run: Run) -> list[dict[str, float]]:
+def alone(run: Run) -> tuple[list[dict[str, float]],
+                             dict[int, tuple[Smoothed, np.ndarray]]]:
     """Each robot's own data, smoothed from dead reckoning; and from the truth, to see
     whether that finds a more probable answer (``truth_start_lower``: by more than
-    ``SAME_COST`` of the cost)."""
-    rows = []
+    ``SAME_COST`` of the cost).  ->  the rows, and each robot's answer and pose_of."""
+    rows, answers = [], {}
     for k, seq in run.data.items():
         t0 = time.perf_counter()
         prob, of = problem(seq, run.params)
@@ -132,18 +134,28 @@ def alone(run: Run) -> list[dict[str, float]]:
         seconds = time.perf_counter() - t0
         other = smooth(prob, _truth_start(run, k, prob, {k: of}))
         rows.append({**_judged(run, k, out, {k: of}), "seconds": seconds,
-                     "truth_start_lower": float(other.cost_per_dof
-                                                < (1 - SAME_COST) * out.cost_per_dof)})
-    return rows
+                     "truth_start_lower": float(_lower(other, out))})
+        answers[k] = (out, of)
+    return rows, answers
 
 
-def group(run: Run) -> dict[str, float]:
-    """Every robot's data and detections as one problem, smoothed from the truth."""
+def _lower(a: Smoothed, b: Smoothed) -> bool:
+    """Whether answer a is more probable than b (by more than ``SAME_COST``)."""
+    return a.cost_per_dof < (1 - SAME_COST) * b.cost_per_dof
+
+
+def group(run: Run, answers: dict[int, tuple[Smoothed, np.ndarray]]) -> dict[str, float]:
+    """Every robot's data and detections as one problem, smoothed from the robots' own
+    answers placed by their detections (``group_start``); and from the truth, to see
+    whether that finds a more probable answer."""
     t0 = time.perf_counter()
     prob, pose_of = joint_problem(run.data, run.params, run.det_sigma)
     anchor = min(run.data)
-    out = smooth(prob, _truth_start(run, anchor, prob, pose_of))
-    return {**_judged(run, anchor, out, pose_of), "seconds": time.perf_counter() - t0}
+    out = smooth(prob, group_start(run.data, prob, pose_of, answers))
+    seconds = time.perf_counter() - t0
+    other = smooth(prob, _truth_start(run, anchor, prob, pose_of))
+    return {**_judged(run, anchor, out, pose_of), "seconds": seconds,
+            "truth_start_lower": float(_lower(other, out))}
 
 
 def fastslam(scenario_name: str, seed: int, method: str, particles: int
@@ -190,11 +202,12 @@ def main() -> None:
                                                "group": []}
     for seed in args.seeds:
         run = simulated(args.scenario, seed)
+        solo, answers = alone(run)
         new = {"single": fastslam(args.scenario, seed, "single", args.particles),
-               "alone": alone(run),
+               "alone": solo,
                "posterior": [_mean_row(fastslam(args.scenario, seed, "posterior",
                                                 args.particles))],
-               "group": [group(run)]}
+               "group": [group(run, answers)]}
         for key, found in new.items():
             rows[key] += found
         print(f"seed {seed}: map error, alone: smoother "
@@ -204,8 +217,10 @@ def main() -> None:
               f"(by id {new['group'][0]['by_id']:.2f}), posterior "
               f"{new['posterior'][0]['map_error']:.2f}",
               file=sys.stderr, flush=True)
-    print(f"\n{args.scenario}, known association, seeds {args.seeds[0]}-{args.seeds[-1]} "
-          f"({len(args.seeds)}): mean ± 95% interval "
+    seeds = (f"{args.seeds[0]}-{args.seeds[-1]}"
+             if args.seeds == list(range(args.seeds[0], args.seeds[-1] + 1))
+             else ",".join(map(str, args.seeds)))
+    print(f"\n{args.scenario}, known association, seeds {seeds}: mean ± 95% interval "
           "over the robots' runs (alone) or the seeds (the group)")
     columns = ("map_error", "aligned", "ate", "by_id", "aligned_by_id")
     print(f"{'':44s} " + " ".join(f"{c:>14s}" for c in
@@ -223,8 +238,10 @@ def main() -> None:
           f"{statistics.median(r['cost_per_dof'] for r in rows['group']):.3f}; "
           f"{statistics.median(r['seconds'] for r in solo):.1f} s per robot alone, "
           f"{statistics.median(r['seconds'] for r in rows['group']):.1f} s per group; "
-          f"alone, a start at the truth found a more probable answer in "
-          f"{sum(r['truth_start_lower'] for r in solo):.0f} of {len(solo)} runs")
+          f"a start at the truth found a more probable answer in "
+          f"{sum(r['truth_start_lower'] for r in solo):.0f} of {len(solo)} runs alone, "
+          f"{sum(r['truth_start_lower'] for r in rows['group']):.0f} of "
+          f"{len(rows['group'])} groups")
 
 
 if __name__ == "__main__":

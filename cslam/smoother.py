@@ -14,7 +14,8 @@ the covariance of their noise linearised (``agents.fastslam.predict_moments``); 
 observation is range and bearing (38) of a landmark with the sensor noise; a detection
 is range, bearing and relative heading of another robot with the detector's noise.
 Gauss-Newton with Levenberg-Marquardt damping on the sparse normal equations, from a
-given start or from dead reckoning, a window of poses at a time.
+given start or from dead reckoning, a window of poses at a time; a group from its
+robots' own answers placed by their detections (``group_start``).
 
 Shapes: T timesteps, V poses (one per timestep with controls, and a start pose for
 each robot but the first), Z observations, L landmarks seen, D detections.
@@ -30,7 +31,8 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
 from agents.fastslam import FilterParams, predict_moments
-from agents.se2 import compose, inverse, wrap_angle
+from agents.frames import FrameTable, transform_from_detections
+from agents.se2 import compose, inverse, mean_pose, transform_points, wrap_angle
 from protocol.messages import SensorData
 
 WINDOW = 40  # poses added to the trajectory between two solves
@@ -365,6 +367,41 @@ def initial_guess(prob: Problem, pose_of: dict[int, np.ndarray],
             raise ValueError(f"pose {v} is in no timestep and starts no chain")
         X[v] = compose(X[after[0]], inverse(prob.odometry[after[0]]))
     return X, landmarks[prob.ids].copy()
+
+
+def group_start(seqs: dict[int, list[SensorData]], prob: Problem,
+                pose_of: dict[int, np.ndarray], alone: dict[int, tuple[Smoothed, np.ndarray]]
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """A start for a group's problem (``joint_problem`` of ``seqs``) without the truth:
+    each robot's own answer (``alone``: its ``Smoothed`` and ``pose_of``) placed in the
+    first robot's frame by the mean transform its detections give, chained from the
+    first robot; the landmarks averaged over the robots that have them.
+
+    Raises ``ValueError`` for a robot that no detection links to the first."""
+    at = {k: out.at(of) for k, (out, of) in alone.items()}
+    found: dict[tuple[int, int], list[np.ndarray]] = {}
+    for a, seq in seqs.items():
+        for t, s in enumerate(seq):
+            for j, b in enumerate(s.det_ids.tolist()):
+                if b in at and s.det_has_heading[j]:
+                    T = transform_from_detections(at[a][t], at[b][t], s.det[j], None)
+                    assert T is not None
+                    found.setdefault((a, b), []).append(T)
+    table = FrameTable()
+    for (a, b), Ts in sorted(found.items()):
+        table.add(b, a, mean_pose(np.array(Ts), np.full(len(Ts), 1.0 / len(Ts))))
+    first = min(seqs)
+    poses, sums = {}, np.zeros((int(prob.ids.max(initial=-1)) + 1, 3))
+    for k, (out, _) in alone.items():
+        T = table.find(k, first)
+        if T is None:
+            raise ValueError(f"no detection links robot {k} to robot {first}")
+        poses[k] = np.array([compose(T, x) for x in at[k]]).reshape(-1, 3)
+        sums[out.ids, :2] += transform_points(T, out.landmarks)
+        sums[out.ids, 2] += 1.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        landmarks = sums[:, :2] / sums[:, 2:]
+    return initial_guess(prob, pose_of, poses, landmarks)
 
 
 @dataclass(frozen=True, slots=True)

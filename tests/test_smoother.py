@@ -14,6 +14,7 @@ from cslam.metrics import map_metrics, points_to_world
 from cslam.smoother import (
     MIN_RANGE_SIGMAS,
     _dead_reckoning,
+    group_start,
     initial_guess,
     joint_problem,
     problem,
@@ -49,12 +50,16 @@ def _in_own_frame(world: World, truth: np.ndarray) -> tuple[np.ndarray, np.ndarr
             points_to_world(local, world.info().landmarks), start)
 
 
-def _two_robots(steps: int
+def _two_robots(steps: int, heading_2: float | None = None
                 ) -> tuple[World, dict[int, list[SensorData]], dict[int, np.ndarray]]:
     """Both robots' data of a small known-association run (they meet head-on at once,
-    detecting each other), and their true poses (T, 3)."""
-    sc = parse_scenario(scenario_text(robots=2, steps=steps, method="single",
-                                      association="known"), "two.toml")
+    detecting each other; robot 2 turned to ``heading_2`` at the start if given), and
+    their true poses (T, 3)."""
+    text = scenario_text(robots=2, steps=steps, method="single", association="known")
+    if heading_2 is not None:
+        assert "start = [40.0, 16.0, 3.1416]" in text
+        text = text.replace("start = [40.0, 16.0, 3.1416]", f"start = [40.0, 16.0, {heading_2}]")
+    sc = parse_scenario(text, "two.toml")
     world = World(sc, "t")
     data: dict[int, list[SensorData]] = {1: [], 2: []}
     truth: dict[int, list[np.ndarray]] = {1: [], 2: []}
@@ -294,3 +299,36 @@ def test_dead_reckoning_follows_the_odometry() -> None:
     poses, _, _ = _in_own_frame(world, truth)
     np.testing.assert_allclose(np.vstack([np.zeros((1, 3)), X])[pose_of + 1], poses,
                                atol=0.02)
+
+
+def test_the_group_starts_without_the_truth() -> None:
+    """Each robot smoothed alone, placed in robot 1's frame by its detections: the
+    group's answer from there is the one a start at the truth finds; a robot that no
+    detection links to the others cannot be placed. (Robot 2 starts turned by 115
+    degrees against robot 1, not 180: a transform turned by 180 degrees is its own
+    inverse, which would hide one taken the wrong way round.)"""
+    world, data, truth = _two_robots(80, heading_2=2.0)
+    params = FilterParams.from_config(world.agent_config(1))
+    prob, pose_of = joint_problem(data, params, _det_sigma(world))
+    alone = {}
+    for k in (1, 2):
+        single, of = problem(data[k], params)
+        alone[k] = (smooth(single), of)
+    start = group_start(data, prob, pose_of, alone)
+    info = world.info()
+    local = inverse(info.starts[0])
+    poses = {k: np.array([compose(local, x) for x in truth[k]]) for k in (1, 2)}
+    # robot 2's start is placed near its true place in robot 1's frame
+    placed = start[0][pose_of[2][0]]
+    assert np.hypot(*(placed[:2] - poses[2][0, :2])) < 1.0
+    assert abs(placed[2] - poses[2][0, 2]) < np.deg2rad(5)
+    built = smooth(prob, start)
+    found = smooth(prob, initial_guess(prob, pose_of, poses,
+                                       points_to_world(local, info.landmarks)))
+    assert built.cost_per_dof == pytest.approx(found.cost_per_dof, rel=1e-6)
+    assert np.abs(built.poses - found.poses).max() < 0.01
+    unseen = {k: [replace(s, det_ids=s.det_ids[:0], det=s.det[:0],
+                          det_has_heading=s.det_has_heading[:0]) for s in v]
+              for k, v in data.items()}
+    with pytest.raises(ValueError, match="no detection links robot 2"):
+        group_start(unseen, prob, pose_of, alone)
