@@ -3,7 +3,10 @@ the most probable trajectories and map of a run, for one robot and for a group."
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -332,3 +335,22 @@ def test_the_group_starts_without_the_truth() -> None:
               for k, v in data.items()}
     with pytest.raises(ValueError, match="no detection links robot 2"):
         group_start(unseen, prob, pose_of, alone)
+
+
+def test_the_floor_benchmark_runs(tmp_path: Path) -> None:
+    """benchmarks/floor.py on a small two-robot scenario: the table's four rows, and a
+    bad option as one line."""
+    scenario = tmp_path / "two.toml"
+    scenario.write_text(scenario_text(robots=2, steps=60))
+    script = Path(__file__).parents[1] / "benchmarks" / "floor.py"
+    done = subprocess.run([sys.executable, str(script), "--seeds", "1", "--scenario",
+                           str(scenario)], capture_output=True, text=True, timeout=300,
+                          check=True)
+    rows = [line for line in done.stdout.splitlines()
+            if line.startswith(("each robot alone", "the group"))]
+    assert len(rows) == 4 and all(len(row.split()) >= 8 for row in rows)
+    assert "cost per degree of freedom" in done.stdout
+    bad = subprocess.run([sys.executable, str(script), "--seeds", "3-1"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and bad.stderr.strip().splitlines()[-1].endswith(
+        "seed range '3-1' runs backwards")
