@@ -24,6 +24,11 @@ from tests.live_support import write_row
 from tests.runtime_support import Processes, new_run_id, rows, wait_until
 
 CUT_S = 4.0
+RATE = 4  # timesteps of 0.2 s simulated time, run 4 times as fast: 0.05 s each
+# How soon robot 1 must merge again once its links are back (timesteps): TCP resends
+# what a cut link lost with exponential backoff, so its next try can come up to about
+# as long after the link is back as the cut lasted; then a second for the agents.
+MERGE_WITHIN = round((CUT_S + 1.0) / (0.2 / RATE))
 
 
 @pytest.fixture(params=[2, 3, 4], ids=lambda n: f"{n}-robots")
@@ -45,7 +50,7 @@ def test_a_robot_cut_off_from_the_others_goes_on_alone_and_merges_again_after(
     config.write_text(netns.ZENOH_CONFIG)
     with Processes() as procs:
         started, _ = netns.start_in_namespaces(procs, network, run, scenario, out, config,
-                                               robots, "--realtime", "--rate=4",
+                                               robots, "--realtime", f"--rate={RATE}",
                                                deadline_s=0.2)
         multi = lambda: {r["robot"] for r in rows(out) if r["mode"] == "multi"}  # noqa: E731
         wait_until(lambda: len(multi()) == len(robots), 90, "the agents to merge")
@@ -76,7 +81,8 @@ def test_a_robot_cut_off_from_the_others_goes_on_alone_and_merges_again_after(
     for k in robots:
         back = [t for t in range(restored, last[k] + 1) if modes[k][t] == "multi"]
         assert back, f"robot {k} never merged again after the links came back"
-        assert back[0] - restored <= 40, f"robot {k} merged {back[0] - restored} steps late"
+        assert back[0] - restored <= MERGE_WITHIN, \
+            f"robot {k} merged {back[0] - restored} steps late"
     heard = [int(r["msgs_recv"]) for r in mine[1][restored:] if r["mode"] == "multi"]
     assert heard and min(heard) > 0, "robot 1 merged without messages"
 
