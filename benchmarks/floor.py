@@ -36,8 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.fastslam import FilterParams
-from agents.frames import procrustes
-from agents.se2 import compose, inverse, transform_points
+from agents.se2 import compose, inverse
 from cslam.compare import interval, parse_seeds
 from cslam.metrics import (
     aligned_map_error,
@@ -45,6 +44,7 @@ from cslam.metrics import (
     map_metrics,
     points_to_world,
     position_error,
+    rigid_fit_error,
     se2_to_world,
 )
 from cslam.sim import simulate
@@ -105,11 +105,10 @@ def _judged(run: Run, frame_of: int, out: Smoothed, pose_of: dict[int, np.ndarra
     ate = [ate_rmse(position_error(se2_to_world(start, out.at(of)), run.truth[k]))
            for k, of in pose_of.items()]
     truth = info.landmarks[out.ids]
-    fitted = transform_points(procrustes(truth, lm), lm)
     return {"map_error": map_metrics(lm, info.landmarks, info.match_gate).mean_error,
             "aligned": aligned_map_error(lm, info.landmarks, info.match_gate),
             "ate": float(np.mean(ate)), "by_id": float(np.hypot(*(lm - truth).T).mean()),
-            "aligned_by_id": float(np.hypot(*(fitted - truth).T).mean()),
+            "aligned_by_id": rigid_fit_error(lm, truth),
             "cost_per_dof": out.cost_per_dof}
 
 

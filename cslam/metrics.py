@@ -161,9 +161,18 @@ def aligned_map_error(est_world: np.ndarray, truth: np.ndarray, gate: float) -> 
     est_world = np.asarray(est_world, dtype=float).reshape(-1, 2)
     truth = np.asarray(truth, dtype=float).reshape(-1, 2)
     ei, ti = match_landmarks(est_world, truth, gate)
-    if ei.size < 3:
+    return rigid_fit_error(est_world[ei], truth[ti])
+
+
+def rigid_fit_error(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean distance of points ``a`` to their partners ``b`` after the rigid transform
+    of ``a`` that best aligns them (least squares). NaN below 3 pairs.
+
+    Parameters: ``a``, ``b`` shape (P, 2), row i of one the partner of row i of the
+    other.
+    """
+    if a.shape[0] < 3:
         return math.nan
-    a, b = est_world[ei], truth[ti]
     ca, cb = a.mean(axis=0), b.mean(axis=0)
     u, v = a - ca, b - cb
     th = math.atan2(float((u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]).sum()),

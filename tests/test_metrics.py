@@ -18,6 +18,7 @@ from cslam.metrics import (
     match_landmarks,
     points_to_world,
     position_error,
+    rigid_fit_error,
     se2_to_world,
     wrap_angle,
 )
@@ -219,3 +220,16 @@ def test_aligned_map_error_removes_only_the_rigid_registration_error() -> None:
     assert aligned_map_error(noisy, truth, 5.0) == pytest.approx(
         map_metrics(noisy, truth, 5.0).mean_error, rel=0.15)
     assert math.isnan(aligned_map_error(truth[:2], truth, 5.0))
+
+
+def test_rigid_fit_error_of_given_pairs() -> None:
+    """Pairs given by row, not matched: a map turned by 20 degrees about a far point
+    (beyond any matching gate) fits exactly; a swapped pair does not."""
+    rng = np.random.default_rng(3)
+    truth = rng.uniform(0, 50, (20, 2))
+    turned = points_to_world(np.array([40.0, -30.0, np.deg2rad(20.0)]), truth)
+    assert rigid_fit_error(turned, truth) == pytest.approx(0.0, abs=1e-9)
+    swapped = turned.copy()
+    swapped[[0, 1]] = swapped[[1, 0]]
+    assert rigid_fit_error(swapped, truth) > 0.1
+    assert math.isnan(rigid_fit_error(turned[:2], truth[:2]))
