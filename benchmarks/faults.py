@@ -347,11 +347,7 @@ def veth_down(steps: int, deadline_s: float, down_s: float) -> Outcome:
             wait_until(lambda: all(60 in arrivals(seen).get(k, {}) for k in robots), 120,
                        "timestep 60")
             at = time.monotonic()
-            for k in robots[1:]:
-                net.set_link("a1", f"a{k}", up=False)
-            time.sleep(down_s)
-            for k in robots[1:]:
-                net.set_link("a1", f"a{k}", up=True)
+            net.cut_for("a1", [f"a{k}" for k in robots[1:]], down_s)
             codes = {name: procs.finish(p, 180)[0] for name, p in started.items()}
         finally:
             if observer.poll() is None:

@@ -31,10 +31,7 @@ PAIR: list[Robot] = [  # side by side, 8 m apart: linked and detecting each othe
 
 def write_pair(path: Path, steps: int) -> Path:
     """The PAIR scenario, with all-round detection (their frames merge within 3 s)."""
-    write_scenario(path, PAIR, steps=steps)
-    with path.open("a") as f:
-        f.write("\n[detect]\nfov_deg = 360.0\n")
-    return path
+    return _all_round(write_scenario(path, PAIR, steps=steps))
 
 
 def write_row(path: Path, robots: int, steps: int) -> Path:
@@ -43,7 +40,11 @@ def write_row(path: Path, robots: int, steps: int) -> Path:
     route = [(1 + k, (10.0, 10.0 + 6 * k, 0.0),
               [(50.0, 10.0 + 6 * k), (50.0, 30.0 + 6 * k), (10.0, 30.0 + 6 * k)])
              for k in range(robots)]
-    write_scenario(path, route, steps=steps)
+    return _all_round(write_scenario(path, route, steps=steps))
+
+
+def _all_round(path: Path) -> Path:
+    """The scenario file at ``path`` with all-round detection."""
     with path.open("a") as f:
         f.write("\n[detect]\nfov_deg = 360.0\n")
     return path

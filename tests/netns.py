@@ -4,14 +4,16 @@ real link cuts (`ip link set DEV down`) between processes of a run.
 ``Network(["w", "a1", "a2"], [("w", "a1"), ("w", "a2"), ("a1", "a2")])`` makes one
 namespace per name and one veth pair per link, each link its own /24 of 10.231.0.0/16;
 ``address("a1", "a2")`` is a1's address on its link to a2, ``exec_prefix("a1")`` the
-command prefix that runs a process inside a1, and ``set_link("a1", "a2", up=False)``
-cuts the link. ``mesh`` and ``start_in_namespaces`` lay out a whole run. Needs root
-(CAP_NET_ADMIN) and the ``ip`` command: ``unavailable()`` says why not, for a skip."""
+command prefix that runs a process inside a1, ``set_link("a1", "a2", up=False)`` cuts
+the link and ``cut_for("a1", ["a2"], 4.0)`` cuts it for 4 s. ``mesh`` and
+``start_in_namespaces`` lay out a whole run. Needs root (CAP_NET_ADMIN) and the ``ip``
+command: ``unavailable()`` says why not, for a skip."""
 
 from __future__ import annotations
 
 import shutil
 import subprocess
+import time
 import uuid
 from pathlib import Path
 from types import TracebackType
@@ -94,6 +96,15 @@ class Network:
         for me, other in ((a, b), (b, a)):
             _ip("-n", self.ns[me], "link", "set", self._dev[(me, other)],
                 "up" if up else "down")
+
+    def cut_for(self, a: str, others: list[str], seconds: float) -> None:
+        """Take the links between ``a`` and each of ``others`` down for ``seconds``, then
+        up again."""
+        for b in others:
+            self.set_link(a, b, up=False)
+        time.sleep(seconds)
+        for b in others:
+            self.set_link(a, b, up=True)
 
 
 def mesh(robots: list[int]) -> Network:

@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -54,12 +53,8 @@ def test_a_robot_cut_off_from_the_others_goes_on_alone_and_merges_again_after(
                                                deadline_s=0.2)
         multi = lambda: {r["robot"] for r in rows(out) if r["mode"] == "multi"}  # noqa: E731
         wait_until(lambda: len(multi()) == len(robots), 90, "the agents to merge")
-        for other in others:
-            network.set_link("a1", other, up=False)
         cut = max(int(r["timestep"]) for r in rows(out))
-        time.sleep(CUT_S)
-        for other in others:
-            network.set_link("a1", other, up=True)
+        network.cut_for("a1", others, CUT_S)
         now = rows(out)
         restored = max(int(r["timestep"]) for r in now)
         lag = restored - max(int(r["timestep"]) for r in now if r["robot"] == "1")
