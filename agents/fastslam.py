@@ -264,31 +264,39 @@ class Association:
     near: np.ndarray
 
 
-def _unique_per_particle(slot: np.ndarray, score: np.ndarray) -> np.ndarray:
-    """Keep, where several observations of one particle chose the same slot, only the
-    best-scoring one (the others become unassociated).
+def assign_one_to_one(score: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Per particle, observations take candidates one to one, the best-scoring pair
+    first (greedy): an observation whose best candidate went to a better-scoring
+    observation takes its next best one, if any is left.
 
-    slot, score : shape (N, Z)  ->  slot, shape (N, Z)
+    score : shape (N, Z, W), lower is better, inf where not allowed;  cols : shape (W,)
+    ->  slot, shape (N, Z): the chosen column of ``cols``, -1 for none
     """
-    n_idx, z_idx = np.nonzero(slot >= 0)
-    if n_idx.size < 2:
-        return slot
-    key = n_idx * (slot.max() + 1) + slot[n_idx, z_idx]
-    order = np.lexsort((score[n_idx, z_idx], key))
-    dup = np.zeros(order.size, dtype=bool)
-    dup[1:] = key[order][1:] == key[order][:-1]
-    out = slot.copy()
-    out[n_idx[order[dup]], z_idx[order[dup]]] = -1
-    return out
+    n, z_count, w_count = score.shape
+    slot = np.full((n, z_count), -1)
+    left = score.copy()
+    rows = np.arange(n)
+    for _ in range(min(z_count, w_count)):
+        z_idx, w_idx = np.divmod(left.reshape(n, -1).argmin(axis=1), w_count)
+        ok = np.isfinite(left[rows, z_idx, w_idx])
+        if not ok.any():
+            break
+        r, z_idx, w_idx = rows[ok], z_idx[ok], w_idx[ok]
+        slot[r, z_idx] = cols[w_idx]
+        left[r, z_idx, :] = np.inf
+        left[r, :, w_idx] = np.inf
+    return slot
 
 
 def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams,
                       pose_cov: np.ndarray | None = None) -> Association:
-    """Per-particle maximum-likelihood association (15) with two gates: an observation
-    updates the most likely landmark whose Mahalanobis distance is below ``gate_known``;
-    it creates a landmark when every distance exceeds ``gate_new``; in between it is
-    ambiguous and ignored. With ``pose_cov`` (the FastSLAM 2.0 motion prior) the pose's
-    uncertainty is part of the innovation covariance: S += G P G^T.
+    """Per-particle maximum-likelihood association (15) with two gates: observations
+    update landmarks whose Mahalanobis distance is below ``gate_known``, one to one, the
+    most likely pair first (``assign_one_to_one``: one landmark is seen once a scan, so
+    an observation whose best landmark a likelier one took takes its next best); an
+    observation creates a landmark when every distance exceeds ``gate_new``; otherwise
+    it is ambiguous and ignored. With ``pose_cov`` (the FastSLAM 2.0 motion prior) the
+    pose's uncertainty is part of the innovation covariance: S += G P G^T.
 
     obs : shape (Z, 2);  pose_cov : shape (N, 3, 3) or None
     """
@@ -306,12 +314,10 @@ def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams,
                            np.zeros((n, cols.size), bool))
     valid = near_range[:, cols]  # (N, W)
     if p.kernels and pose_cov is None:
-        slot, best_score, min_d2, near = kernels.slam().gate_unknown(
+        slot, gated, min_d2, near = kernels.slam().gate_unknown(
             ps.poses, ps.means, ps.covs, cols, valid, obs, p.R[0, 0], p.R[0, 1], p.R[1, 1],
             p.gate_known, p.gate_new)
-        chosen = slot >= 0
-        return Association(_unique_per_particle(slot, best_score),
-                           ~chosen & (min_d2 > p.gate_new), cols, near)
+        return Association(slot, ~gated & (min_d2 > p.gate_new), cols, near)
     zhat, H, S = observation_model(ps.poses[:, None, :], ps.means[:, cols], ps.covs[:, cols],
                                    p.R)
     s00, s01, s11 = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]
@@ -330,13 +336,9 @@ def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams,
     d2[~np.broadcast_to(valid[:, None, :], d2.shape)] = np.inf
     # Maximum likelihood: minimise d2 + log|S| among the gated candidates.
     score = np.where(d2 < p.gate_known, d2 + np.log(det)[:, None, :], np.inf)
-    best = score.argmin(axis=2)
-    best_score = np.take_along_axis(score, best[..., None], axis=2)[..., 0]
-    chosen = np.isfinite(best_score)
-    slot = np.where(chosen, cols[best], -1)
-    slot = _unique_per_particle(slot, best_score)
-    min_d2 = d2.min(axis=2)
-    new = ~chosen & (min_d2 > p.gate_new)
+    slot = assign_one_to_one(score, cols)
+    gated = np.isfinite(score).any(axis=2)
+    new = ~gated & (d2.min(axis=2) > p.gate_new)
     near = (d2 < p.gate_new).any(axis=1)  # (N, W)
     return Association(slot, new, cols, near)
 

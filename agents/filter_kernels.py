@@ -148,24 +148,32 @@ def update_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
 
 @njit(cache=True)
 def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
-                        cols: np.ndarray, valid: np.ndarray, obs: np.ndarray,
-                        r00: float, r01: float, r11: float, gate_known: float,
-                        gate_new: float) -> tuple[np.ndarray, np.ndarray, np.ndarray,
-                                                  np.ndarray]:
-    """The gating of ``fastslam.associate_unknown`` (FastSLAM 1.0): per particle and
-    observation, the maximum-likelihood candidate below ``gate_known`` and its score
-    (d2 + log|S|), the smallest Mahalanobis distance, and which candidates lie
-    within ``gate_new`` of some observation.
+                 cols: np.ndarray, valid: np.ndarray, obs: np.ndarray,
+                 r00: float, r01: float, r11: float, gate_known: float,
+                 gate_new: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The gating and assignment of ``fastslam.associate_unknown`` (FastSLAM 1.0): per
+    particle, observations take candidates below ``gate_known`` one to one by score
+    (d2 + log|S|), the best pair first, ties to the lower observation and then the
+    lower candidate, as ``fastslam.assign_one_to_one``; with which observations had a
+    candidate below ``gate_known``, the smallest Mahalanobis distance, and which
+    candidates lie within ``gate_new`` of some observation.
 
     poses : (N, 3);  means : (N, C, 2);  covs : (N, C, 2, 2);  cols : (W,) slots;
-    valid : (N, W);  obs : (Z, 2)  ->  best slot (N, Z) (-1: none), its score
-    (N, Z), min d2 (N, Z), near (N, W)
+    valid : (N, W);  obs : (Z, 2)  ->  slot (N, Z) (-1: none), gated (N, Z),
+    min d2 (N, Z), near (N, W)
     """
     n, w_count, z_count = poses.shape[0], cols.shape[0], obs.shape[0]
     slot = np.full((n, z_count), -1, dtype=np.int64)
-    best = np.full((n, z_count), np.inf)
+    gated = np.zeros((n, z_count), dtype=np.bool_)
     min_d2 = np.full((n, z_count), np.inf)
     near = np.zeros((n, w_count), dtype=np.bool_)
+    # Per candidate: predicted range and bearing, S^-1 and log|S|.
+    pred = np.empty((w_count, 6))
+    # The gated pairs of one particle, in (observation, candidate) order.
+    pair_score = np.empty(w_count * z_count)
+    pair_z = np.empty(w_count * z_count, dtype=np.int64)
+    pair_k = np.empty(w_count * z_count, dtype=np.int64)
+    taken = np.zeros(w_count, dtype=np.bool_)
     for i in range(n):
         px, py, pth = poses[i, 0], poses[i, 1], poses[i, 2]
         for k in range(w_count):
@@ -175,7 +183,6 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
             dx, dy = means[i, c, 0] - px, means[i, c, 1] - py
             q = max(dx * dx + dy * dy, 1e-9)
             r = math.sqrt(q)
-            bearing = _wrap_mod(math.atan2(dy, dx) - pth)
             a, b, c_, d = dx / r, dy / r, -dy / q, dx / q
             sxx, sxy, syy = covs[i, c, 0, 0], covs[i, c, 0, 1], covs[i, c, 1, 1]
             u0, u1 = a * sxx + b * sxy, a * sxy + b * syy
@@ -184,17 +191,30 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
             s01 = u0 * c_ + u1 * d + r01
             s11 = w0 * c_ + w1 * d + r11
             det = s00 * s11 - s01 * s01
-            i00, i01, i11 = s11 / det, -s01 / det, s00 / det
-            log_det = math.log(det)
-            for j in range(z_count):
-                nu_r = obs[j, 0] - r
-                nu_b = _wrap_mod(obs[j, 1] - bearing)
-                d2 = i00 * nu_r * nu_r + 2.0 * i01 * nu_r * nu_b + i11 * nu_b * nu_b
+            pred[k, 0], pred[k, 1] = r, _wrap_mod(math.atan2(dy, dx) - pth)
+            pred[k, 2], pred[k, 3], pred[k, 4] = s11 / det, -s01 / det, s00 / det
+            pred[k, 5] = math.log(det)
+        m = 0
+        for j in range(z_count):
+            for k in range(w_count):
+                if not valid[i, k]:
+                    continue
+                nu_r = obs[j, 0] - pred[k, 0]
+                nu_b = _wrap_mod(obs[j, 1] - pred[k, 1])
+                d2 = (pred[k, 2] * nu_r * nu_r + 2.0 * pred[k, 3] * nu_r * nu_b
+                      + pred[k, 4] * nu_b * nu_b)
                 if d2 < min_d2[i, j]:
                     min_d2[i, j] = d2
                 if d2 < gate_new:
                     near[i, k] = True
-                if d2 < gate_known and d2 + log_det < best[i, j]:
-                    best[i, j] = d2 + log_det
-                    slot[i, j] = c
-    return slot, best, min_d2, near
+                if d2 < gate_known:
+                    gated[i, j] = True
+                    pair_score[m], pair_z[m], pair_k[m] = d2 + pred[k, 5], j, k
+                    m += 1
+        taken[:] = False
+        for e in np.argsort(pair_score[:m], kind="mergesort"):  # stable: ties in order
+            j, k = pair_z[e], pair_k[e]
+            if slot[i, j] < 0 and not taken[k]:
+                slot[i, j] = cols[k]
+                taken[k] = True
+    return slot, gated, min_d2, near

@@ -216,6 +216,26 @@ def test_unknown_association_by_maximum_likelihood_with_gates() -> None:
     assert a.slot[1, 0] == 1
 
 
+@pytest.mark.parametrize("compiled", [False, True])
+def test_an_observation_that_loses_its_landmark_takes_its_next_best(compiled: bool) -> None:
+    """One landmark is seen once a scan: of two observations that both gate to landmark
+    A, the likelier takes A and the other its second choice B (not nothing), whichever
+    order they come in."""
+    from agents import kernels
+
+    if compiled and not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    p = replace(params(sigma_range=0.2, sigma_bearing=np.deg2rad(1)), kernels=compiled)
+    ps = ParticleSet.empty(1, capacity=4)
+    ps.insert(np.array([0, 0]), np.array([[10.0, 0.0], [10.0, 1.0]]),
+              np.tile(np.eye(2) * 0.01, (2, 1, 1)), np.array([100, 101]))
+    at_a = [10.0, 0.0]
+    nearer_a = [10.02, 0.045]  # within the gates of both, likelier A than B
+    for obs, taken in (([at_a, nearer_a], [0, 1]), ([nearer_a, at_a], [1, 0])):
+        a = associate_unknown(ps, np.array(obs), p)
+        assert a.slot[0].tolist() == taken and not a.new.any()
+
+
 def test_unknown_observation_creates_shared_labels_and_prunes_unseen() -> None:
     p = params(sigma_range=0.2, sigma_bearing=np.deg2rad(1))
     ps = ParticleSet.empty(3)
