@@ -294,9 +294,11 @@ def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams,
     update landmarks whose Mahalanobis distance is below ``gate_known``, one to one, the
     most likely pair first (``assign_one_to_one``: one landmark is seen once a scan, so
     an observation whose best landmark a likelier one took takes its next best); an
-    observation creates a landmark when every distance exceeds ``gate_new``; otherwise
-    it is ambiguous and ignored. With ``pose_cov`` (the FastSLAM 2.0 motion prior) the
-    pose's uncertainty is part of the innovation covariance: S += G P G^T.
+    observation creates a landmark when every distance exceeds ``gate_new``; it is
+    ignored when it lies between the gates, or when every landmark within
+    ``gate_known`` of it went to likelier observations. With ``pose_cov`` (the FastSLAM
+    2.0 motion prior) the pose's uncertainty is part of the innovation covariance:
+    S += G P G^T.
 
     obs : shape (Z, 2);  pose_cov : shape (N, 3, 3) or None
     """

@@ -236,6 +236,22 @@ def test_an_observation_that_loses_its_landmark_takes_its_next_best(compiled: bo
         assert a.slot[0].tolist() == taken and not a.new.any()
 
 
+@pytest.mark.parametrize("compiled", [False, True])
+def test_tied_observations_take_landmarks_in_order(compiled: bool) -> None:
+    """Three identical observations of two identical landmarks: the first takes the
+    first landmark, the second the second, the third none (and is not new)."""
+    from agents import kernels
+
+    if compiled and not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    p = replace(params(sigma_range=0.2, sigma_bearing=np.deg2rad(1)), kernels=compiled)
+    ps = ParticleSet.empty(1, capacity=4)
+    ps.insert(np.array([0, 0]), np.array([[10.0, 0.0], [10.0, 0.0]]),
+              np.tile(np.eye(2) * 0.01, (2, 1, 1)), np.array([100, 101]))
+    a = associate_unknown(ps, np.tile([10.0, 0.0], (3, 1)), p)
+    assert a.slot[0].tolist() == [0, 1, -1] and not a.new.any()
+
+
 def test_unknown_observation_creates_shared_labels_and_prunes_unseen() -> None:
     p = params(sigma_range=0.2, sigma_bearing=np.deg2rad(1))
     ps = ParticleSet.empty(3)
