@@ -216,19 +216,27 @@ def test_unknown_association_by_maximum_likelihood_with_gates() -> None:
     assert a.slot[1, 0] == 1
 
 
+def _two_landmarks(means: list[list[float]], compiled: bool
+                   ) -> tuple[ParticleSet, FilterParams]:
+    """One particle at the origin holding two well-known landmarks, and precise-sensor
+    parameters for the numpy (``compiled`` False) or the compiled association."""
+    from agents import kernels
+
+    if compiled and not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    ps = ParticleSet.empty(1, capacity=4)
+    ps.insert(np.array([0, 0]), np.array(means), np.tile(np.eye(2) * 0.01, (2, 1, 1)),
+              np.array([100, 101]))
+    return ps, replace(params(sigma_range=0.2, sigma_bearing=np.deg2rad(1)),
+                       kernels=compiled)
+
+
 @pytest.mark.parametrize("compiled", [False, True])
 def test_an_observation_that_loses_its_landmark_takes_its_next_best(compiled: bool) -> None:
     """One landmark is seen once a scan: of two observations that both gate to landmark
     A, the likelier takes A and the other its second choice B (not nothing), whichever
     order they come in."""
-    from agents import kernels
-
-    if compiled and not kernels.AVAILABLE:
-        pytest.skip("numba is not installed")
-    p = replace(params(sigma_range=0.2, sigma_bearing=np.deg2rad(1)), kernels=compiled)
-    ps = ParticleSet.empty(1, capacity=4)
-    ps.insert(np.array([0, 0]), np.array([[10.0, 0.0], [10.0, 1.0]]),
-              np.tile(np.eye(2) * 0.01, (2, 1, 1)), np.array([100, 101]))
+    ps, p = _two_landmarks([[10.0, 0.0], [10.0, 1.0]], compiled)
     at_a = [10.0, 0.0]
     nearer_a = [10.02, 0.045]  # within the gates of both, likelier A than B
     for obs, taken in (([at_a, nearer_a], [0, 1]), ([nearer_a, at_a], [1, 0])):
@@ -240,14 +248,7 @@ def test_an_observation_that_loses_its_landmark_takes_its_next_best(compiled: bo
 def test_tied_observations_take_landmarks_in_order(compiled: bool) -> None:
     """Three identical observations of two identical landmarks: the first takes the
     first landmark, the second the second, the third none (and is not new)."""
-    from agents import kernels
-
-    if compiled and not kernels.AVAILABLE:
-        pytest.skip("numba is not installed")
-    p = replace(params(sigma_range=0.2, sigma_bearing=np.deg2rad(1)), kernels=compiled)
-    ps = ParticleSet.empty(1, capacity=4)
-    ps.insert(np.array([0, 0]), np.array([[10.0, 0.0], [10.0, 0.0]]),
-              np.tile(np.eye(2) * 0.01, (2, 1, 1)), np.array([100, 101]))
+    ps, p = _two_landmarks([[10.0, 0.0], [10.0, 0.0]], compiled)
     a = associate_unknown(ps, np.tile([10.0, 0.0], (3, 1)), p)
     assert a.slot[0].tolist() == [0, 1, -1] and not a.new.any()
 
