@@ -216,17 +216,18 @@ def test_unknown_association_by_maximum_likelihood_with_gates() -> None:
     assert a.slot[1, 0] == 1
 
 
-def _two_landmarks(means: list[list[float]], compiled: bool
-                   ) -> tuple[ParticleSet, FilterParams]:
-    """One particle at the origin holding two well-known landmarks, and precise-sensor
-    parameters for the numpy (``compiled`` False) or the compiled association."""
+def _landmarks(means: list[list[float]], compiled: bool) -> tuple[ParticleSet, FilterParams]:
+    """One particle at the origin holding well-known landmarks at ``means``, and
+    precise-sensor parameters for the numpy (``compiled`` False) or the compiled
+    association."""
     from agents import kernels
 
     if compiled and not kernels.AVAILABLE:
         pytest.skip("numba is not installed")
-    ps = ParticleSet.empty(1, capacity=4)
-    ps.insert(np.array([0, 0]), np.array(means), np.tile(np.eye(2) * 0.01, (2, 1, 1)),
-              np.array([100, 101]))
+    m = len(means)
+    ps = ParticleSet.empty(1, capacity=m)
+    ps.insert(np.zeros(m, np.int64), np.array(means), np.tile(np.eye(2) * 0.01, (m, 1, 1)),
+              100 + np.arange(m))
     return ps, replace(params(sigma_range=0.2, sigma_bearing=np.deg2rad(1)),
                        kernels=compiled)
 
@@ -236,7 +237,7 @@ def test_an_observation_that_loses_its_landmark_takes_its_next_best(compiled: bo
     """One landmark is seen once a scan: of two observations that both gate to landmark
     A, the likelier takes A and the other its second choice B (not nothing), whichever
     order they come in."""
-    ps, p = _two_landmarks([[10.0, 0.0], [10.0, 1.0]], compiled)
+    ps, p = _landmarks([[10.0, 0.0], [10.0, 1.0]], compiled)
     at_a = [10.0, 0.0]
     nearer_a = [10.02, 0.045]  # within the gates of both, likelier A than B
     for obs, taken in (([at_a, nearer_a], [0, 1]), ([nearer_a, at_a], [1, 0])):
@@ -245,12 +246,15 @@ def test_an_observation_that_loses_its_landmark_takes_its_next_best(compiled: bo
 
 
 @pytest.mark.parametrize("compiled", [False, True])
-def test_tied_observations_take_landmarks_in_order(compiled: bool) -> None:
-    """Three identical observations of two identical landmarks: the first takes the
-    first landmark, the second the second, the third none (and is not new)."""
-    ps, p = _two_landmarks([[10.0, 0.0], [10.0, 0.0]], compiled)
-    a = associate_unknown(ps, np.tile([10.0, 0.0], (3, 1)), p)
-    assert a.slot[0].tolist() == [0, 1, -1] and not a.new.any()
+@pytest.mark.parametrize("count", [2, 12])
+def test_tied_observations_take_landmarks_in_order(compiled: bool, count: int) -> None:
+    """``count`` + 1 identical observations of ``count`` identical landmarks: the first
+    takes the first landmark, the second the second, and so on; the last none (and is
+    not new). At 12 the tied pairs are too many for a sort that is not stable to keep
+    their order by chance."""
+    ps, p = _landmarks([[10.0, 0.0]] * count, compiled)
+    a = associate_unknown(ps, np.tile([10.0, 0.0], (count + 1, 1)), p)
+    assert a.slot[0].tolist() == [*range(count), -1] and not a.new.any()
 
 
 def test_unknown_observation_creates_shared_labels_and_prunes_unseen() -> None:
