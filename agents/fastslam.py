@@ -8,6 +8,7 @@ landmark slots and Z observations.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -39,6 +40,7 @@ class FilterParams:
     resample_ess: float
     resampler: Callable[[np.ndarray, np.random.Generator], np.ndarray]
     proposal: str = "fastslam1"  # or "fastslam2"
+    detect_prob: float = 1.0  # chance that a landmark in range and view is measured
     kernels: bool = kernels.AVAILABLE  # compiled loops where they apply (1.0, fusion)
 
     @classmethod
@@ -57,6 +59,7 @@ class FilterParams:
             resample_ess=cfg.resample_ess,
             resampler=RESAMPLERS[cfg.resampler],
             proposal=cfg.proposal,
+            detect_prob=cfg.detect_prob,
         )
 
     @property
@@ -64,6 +67,15 @@ class FilterParams:
         """Log-likelihood charged for an observation no landmark explains: that of an
         innovation on the association gate under the bare sensor noise."""
         return float(-0.5 * self.gate_known - 0.5 * np.log(np.linalg.det(2 * np.pi * self.R)))
+
+    @property
+    def sighting_weight(self) -> int:
+        """Existence evidence of a sighting, in misses (unknown association): the
+        smallest integer >= 1 and >= 2 (1 - p) / p for the detection probability p, so
+        that a landmark that is there gains evidence in view, by (1 - p) per timestep
+        on average (a miss costs 1). 1 for a sensor that never misses."""
+        p = self.detect_prob
+        return max(1, math.ceil(2.0 * (1.0 - p) / p - 1e-9))
 
 
 # --- motion -----------------------------------------------------------------------------
@@ -407,7 +419,7 @@ def update_map(ps: ParticleSet, assoc: Association, obs: np.ndarray, obs_ids: np
     if new_n.size:
         means, covs = init_landmarks(ps.poses[new_n], obs[new_z], p.R)
         labels = obs_ids[new_z].astype(np.int64) if p.known else mint_labels(robot, t, new_z)
-        ps.insert(new_n, means, covs, labels, 1)
+        ps.insert(new_n, means, covs, labels, 1 if p.known else p.sighting_weight)
     return ObserveStats(int(n_idx.size), int(new_n.size), deleted)
 
 
@@ -474,8 +486,9 @@ def observe_fastslam2(ps: ParticleSet, dts: np.ndarray, controls: np.ndarray,
 
 def _update_existence(ps: ParticleSet, assoc: Association, n_idx: np.ndarray,
                       cols: np.ndarray, p: FilterParams) -> int:
-    """Count +1 for a landmark seen, -1 for one expected in view (well inside range and
-    field of view) but not seen nor near any observation; delete it below zero."""
+    """Count ``p.sighting_weight`` for a landmark seen, -1 for one expected in view (well
+    inside range and field of view) but not seen nor near any observation; delete it
+    below zero."""
     c = assoc.cols
     seen = np.zeros((ps.n, ps.capacity), dtype=bool)
     seen[n_idx, cols] = True
@@ -485,7 +498,7 @@ def _update_existence(ps: ParticleSet, assoc: Association, n_idx: np.ndarray,
     in_view = ((ps.labels[:, c] >= 0) & (rng2 < (0.9 * p.sensor_range) ** 2)
                & (np.abs(bearing) < 0.45 * p.sensor_fov))
     missed = in_view & ~seen[:, c] & ~assoc.near
-    counts = ps.counts[:, c].astype(np.int32) + seen[:, c] - missed
+    counts = ps.counts[:, c].astype(np.int32) + p.sighting_weight * seen[:, c] - missed
     ps.counts[:, c] = np.minimum(counts, COUNT_MAX)
     dead = np.zeros_like(seen)
     dead[:, c] = counts < 0

@@ -155,6 +155,8 @@ class AgentConfig(Validated):
     map_gate: float = scalar(float, low=0.0)  # chi-square, 2 dof: global data association
     proposal: str = scalar(str, choices=PROPOSALS, default="fastslam1")
     encoding: str = scalar(str, choices=ENCODINGS, default="full")  # of consensus messages
+    # chance that a landmark in range and view is measured at a timestep
+    detect_prob: float = scalar(float, low=1e-9, high=1.0, default=1.0)
 
     def check(self, dims: dict[str, int]) -> None:
         if self.gate_new < self.gate_known:

@@ -274,6 +274,25 @@ def test_unknown_observation_creates_shared_labels_and_prunes_unseen() -> None:
     assert (ps.labels[:, 0] == mint_labels(2, 7, np.array([0]))).all()
 
 
+@pytest.mark.parametrize(("detect_prob", "weight"), [(1.0, 1), (0.5, 2), (0.2, 8)])
+def test_a_landmark_seen_twice_outlives_twice_as_many_misses_as_a_sighting_weighs(
+        detect_prob: float, weight: int) -> None:
+    """With a sensor that measures a landmark in view at ``detect_prob`` of the
+    timesteps, a sighting is worth 2 (1 - p) / p misses (at least 1): a landmark made
+    and seen again is kept through twice that many misses in view, deleted at the next."""
+    p = params(sigma_range=0.2, sigma_bearing=np.deg2rad(1), detect_prob=detect_prob)
+    assert p.sighting_weight == weight
+    ps = ParticleSet.empty(3)
+    obs = np.array([[10.0, 0.0], [5.0, 1.0]])
+    for t in range(2):
+        observe(ps, obs, np.full(2, -1, np.int32), p, robot=2, t=t)
+    for t in range(2, 2 * weight + 2):  # the second is in view but not measured
+        observe(ps, obs[:1], np.full(1, -1, np.int32), p, robot=2, t=t)
+        assert (ps.n_used == 2).all(), t
+    observe(ps, obs[:1], np.full(1, -1, np.int32), p, robot=2, t=2 * weight + 2)
+    assert (ps.n_used == 1).all()
+
+
 @pytest.mark.parametrize("model", ["bicycle", "unicycle"])
 def test_predicted_moments_match_sampled_motion(model: str) -> None:
     p = params(motion_model=model)

@@ -4,6 +4,7 @@ shipped excerpt (and, marked slow, of the full Dataset 6 when it is at hand)."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 import time
@@ -511,6 +512,22 @@ def test_the_excerpt_replays_end_to_end_through_the_agents(tmp_path: Path) -> No
     assert sum(r["coverage"] for r in robots) >= 25, summary["robots"]
     with (tmp_path / "out" / "maps" / "landmarks.csv").open() as f:
         assert sum(1 for _ in f) == 16  # header + the 15 landmarks
+
+
+def test_unknown_association_keeps_the_landmarks_the_camera_rarely_measures(
+        tmp_path: Path) -> None:
+    """In Dataset 6 a landmark in view is measured at about a fifth of the timesteps.
+    With the dataset's ``detect_prob`` (0.2) a landmark seen once is kept through the
+    misses that follow; a sensor model that never misses deletes most of them (seed 1:
+    22 landmarks matched over the five robots against 5)."""
+    s = dataset_scenario(EXCERPT, association="unknown", method="single")
+    assert s.sensor.detect_prob == 0.2
+    coverage = {}
+    for p in (0.2, 1.0):
+        run = dataclasses.replace(s, sensor=dataclasses.replace(s.sensor, detect_prob=p))
+        robots = simulate(run, tmp_path / str(p))["robots"].values()
+        coverage[p] = sum(r["coverage"] for r in robots)
+    assert coverage[0.2] >= 18 and coverage[1.0] <= 12, coverage
 
 
 @pytest.mark.slow

@@ -149,6 +149,10 @@ BAD = [
      "[sensor] sigma_range: expected a number >= 0, got -1"),
     ("[sensor]\nsigma_bearing_deg = -1\n" + ROBOT,
      "[sensor] sigma_bearing_deg: expected a number >= 0, got -1"),
+    ("[sensor]\ndetect_prob = 0\n" + ROBOT,
+     "[sensor] detect_prob: expected a number in (0, 1], got 0"),
+    ("[sensor]\ndetect_prob = 1.5\n" + ROBOT,
+     "[sensor] detect_prob: expected a number in (0, 1], got 1.5"),
     ("[detect]\nmax_range = -3\n" + ROBOT, "[detect] max_range: expected a number > 0, got -3"),
     ("[detect]\nfov_deg = 400\n" + ROBOT,
      "[detect] fov_deg: expected a number in (0, 360], got 400"),
@@ -341,7 +345,7 @@ def _full() -> Scenario:
                  '[motion]\nmodel = "unicycle"\nwheelbase = 2.5\ndt = 0.05\nspeed = 1.5\n'
                  "max_steer_deg = 45\nsteer_rate_deg = 90\nsigma_v = 0\nsigma_steer_deg = 0.1\n"
                  "[sensor]\nmax_range = 12.25\nperiod = 0.5\nfov_deg = 120\nsigma_range = 0\n"
-                 "sigma_bearing_deg = 1e-7\n"
+                 "sigma_bearing_deg = 1e-7\ndetect_prob = 0.35\n"
                  "[detect]\nmax_range = 8\nfov_deg = 360\nsigma_range = 0.1\n"
                  "sigma_bearing_deg = 0.3\nsigma_heading_deg = 0.7\n"
                  '[radio]\nrange = 50\n[filter]\nparticles = 3\nresample_ess = 1\n'

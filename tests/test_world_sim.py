@@ -199,6 +199,21 @@ def test_observation_field_of_view() -> None:
     assert data.obs[:, 1] == pytest.approx(np.radians([0.0, 44.0, -44.0]))
 
 
+def test_a_sensor_that_misses_measures_that_share_of_what_it_sees() -> None:
+    """``detect_prob`` 0.5: about half the landmarks in view are measured at each
+    timestep, each by its own draw; the noise of those measured is drawn as at 1, so
+    at 1 nothing else changes."""
+    text = ('association = "known"\nsteps = 200\n' + QUIET + LANDMARKS
+            + robot(1, 10.0, 20.0, HALF_PI, "[[10.0, 40.0], [30.0, 40.0]]", loops=5))
+    full = [st.sensor[1].obs_ids.tolist() for st in run(World(scenario(text), "r"))]
+    half = [st.sensor[1].obs_ids.tolist() for st in run(World(scenario(
+        text.replace("[sensor]\n", "[sensor]\ndetect_prob = 0.5\n")), "r"))]
+    assert all(set(h) <= set(f) for h, f in zip(half, full, strict=True))
+    share = sum(map(len, half)) / sum(map(len, full))
+    assert 0.4 < share < 0.6, share
+    assert len({tuple(h) for h in half}) > 3  # not the same subset every time
+
+
 DETECT_SCENE = (robot(1, 50.0, 50.0, 0.0) + robot(2, 60.0, 50.0, 3.0)
                 + robot(3, 40.0, 50.0, PI) + robot(4, 50.0, 80.5, 0.0))
 

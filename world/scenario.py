@@ -51,6 +51,9 @@ MRCLAM_SIGMA_V = 0.03  # m/s, per control step
 MRCLAM_SIGMA_TURN_DEG = 10.0  # deg/s, per control step
 MRCLAM_SIGMA_RANGE = 0.15  # m
 MRCLAM_SIGMA_BEARING_DEG = 2.0
+# Dataset 6, first 300 s: of the landmarks within 0.9 of the range and 0.45 of the
+# field of view from a robot's true pose, 19 % are measured at a timestep (8-32 % by robot)
+MRCLAM_DETECT_PROB = 0.2
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
@@ -257,6 +260,8 @@ class SensorSpec:
     fov_deg: float = _rule(360.0, _Real(0, 360, low_open=True))
     sigma_range: float = _rule(1.0, _Real(0))
     sigma_bearing_deg: float = _rule(10.0, _Real(0))
+    # chance that a landmark in range and view is measured at a timestep
+    detect_prob: float = _rule(1.0, _Real(0, 1, low_open=True))
 
 
 @dataclass(frozen=True)
@@ -367,7 +372,8 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
         # its timestep (up to P/2); ranges 0.9-8.6 m, bearings within +-0.59 rad
         "sensor": {"max_range": 10.0, "fov_deg": 70.0, "period": 0.2,
                    "sigma_range": MRCLAM_SIGMA_RANGE,
-                   "sigma_bearing_deg": MRCLAM_SIGMA_BEARING_DEG},
+                   "sigma_bearing_deg": MRCLAM_SIGMA_BEARING_DEG,
+                   "detect_prob": MRCLAM_DETECT_PROB},
         "detect": {"max_range": 10.0, "fov_deg": 70.0, "sigma_range": MRCLAM_SIGMA_RANGE,
                    "sigma_bearing_deg": MRCLAM_SIGMA_BEARING_DEG},
         # landmarks stand 0.15-0.3 m apart in places

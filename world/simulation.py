@@ -24,7 +24,7 @@ from world.radio import Cut, LinkDrops, link_strengths
 from world.scenario import Scenario, ScenarioError, dump_scenario
 from world.sensors import add_noise, in_view, polar, robot_detections
 
-CONTROL_NOISE, OBSERVATION_NOISE, DETECTION_NOISE, SHUFFLE = range(4)
+CONTROL_NOISE, OBSERVATION_NOISE, DETECTION_NOISE, SHUFFLE, MISSES = range(5)
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,7 +77,7 @@ def agent_config(s: Scenario, run: str, robot: int) -> AgentConfig:
         sensor_fov=math.radians(s.sensor.fov_deg),
         sigma_range=s.sensor.sigma_range,
         sigma_bearing=math.radians(s.sensor.sigma_bearing_deg),
-        detect_sigma_range=s.detect.sigma_range,
+        detect_prob=s.sensor.detect_prob, detect_sigma_range=s.detect.sigma_range,
         detect_sigma_bearing=math.radians(s.detect.sigma_bearing_deg),
         detect_sigma_heading=math.radians(s.detect.sigma_heading_deg),
         gate_known=s.filter.gate_known, gate_new=s.filter.gate_new,
@@ -87,7 +87,7 @@ def agent_config(s: Scenario, run: str, robot: int) -> AgentConfig:
 
 def _rngs(seed: int, robot: int) -> list[np.random.Generator]:
     return [np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(robot, s)))
-            for s in (CONTROL_NOISE, OBSERVATION_NOISE, DETECTION_NOISE, SHUFFLE)]
+            for s in (CONTROL_NOISE, OBSERVATION_NOISE, DETECTION_NOISE, SHUFFLE, MISSES)]
 
 
 class World:
@@ -190,10 +190,13 @@ class World:
         detection measurements of every robot, detects : shape (K,) which it sees;
         links : shape (K,) its signal strengths.
         """
-        rng_control, rng_obs, rng_det, rng_shuffle = self._rngs[robot]
+        rng_control, rng_obs, rng_det, rng_shuffle, rng_miss = self._rngs[robot]
         # the odometry reports the commanded controls plus noise; the truth used none
         noisy = controls + rng_control.standard_normal(controls.shape) * self._control_sigma
         ids = np.flatnonzero(seen).astype(np.int32)
+        p = self.scenario.sensor.detect_prob
+        if p < 1.0:  # (no draw at 1: the other streams are those of a sensor that never misses)
+            ids = ids[rng_miss.random(len(ids)) < p]
         obs = add_noise(z[ids], self._obs_sigma, rng_obs)
         if self.scenario.association == "unknown":
             order = rng_shuffle.permutation(len(ids))  # the order must not leak identity
