@@ -563,7 +563,7 @@ class Agent:
         theirs = (np.asarray(m.means[b, used], float), np.asarray(m.covs[b, used], float),
                   m.labels[b, used])
         T = fuse_transform(T0, P0, best_map(self.ps), theirs, self.params.known,
-                           self.config.map_gate)
+                           self.config.map_gate, self.config.frame_margin)
         mine_in_theirs = inverse(T)
         self.ps.transform(mine_in_theirs)
         self.frames.add(self.frame, frame, mine_in_theirs)

@@ -13,7 +13,7 @@ from collections import deque
 
 import numpy as np
 
-from agents.global_association import match_indices
+from agents.global_association import match_indices, unambiguous_pairs
 from agents.se2 import (
     compose,
     inverse,
@@ -212,7 +212,7 @@ def detection_transform(my_pose: np.ndarray, my_cov: np.ndarray, their_pose: np.
 def fuse_transform(T0: np.ndarray, P0: np.ndarray,
                    mine: tuple[np.ndarray, np.ndarray, np.ndarray],
                    theirs: tuple[np.ndarray, np.ndarray, np.ndarray], known: bool,
-                   gate: float, rounds: int = 5) -> np.ndarray:
+                   gate: float, margin: float = 0.0, rounds: int = 5) -> np.ndarray:
     """The transform T (the neighbour's frame in mine) that best agrees with both its
     prior estimate T0 (covariance P0: from a detection or the frame table) and the
     landmarks both maps hold: Gauss-Newton on
@@ -220,8 +220,12 @@ def fuse_transform(T0: np.ndarray, P0: np.ndarray,
         (T - T0)^T P0^-1 (T - T0) + sum_f r_f^T (Sigma_f + R Sigma'_f R^T)^-1 r_f,
         r_f = T ⊕ q_f - p_f  (q_f theirs in their frame, p_f mine in my frame).
 
-    Shared landmarks are those with the same label (known association) or gated
-    nearest neighbours under T0 (unknown association). With none, T0 is returned.
+    Shared landmarks are those with the same label (known association) or, under T0,
+    the pairs of a gated one-to-one assignment (unknown association); with ``margin``
+    > 0 only pairs whose d2 is at least ``margin`` below that of every other pair of
+    either landmark (``unambiguous_pairs``): in a map whose landmarks stand closer than
+    their spread, an assignment pairs them at random and turns the frame. With none,
+    T0 is returned.
 
     mine, theirs : (means (A, 2), covs (A, 2, 2), labels (A,)), each in its own frame
     ->  shape (3,)
@@ -234,8 +238,11 @@ def fuse_transform(T0: np.ndarray, P0: np.ndarray,
         pts = transform_points(T0, q_means)
         covs = transform_covs(T0, q_covs) + TRANSFORM_SLACK * np.eye(2)
         # Labels are ignored here: under a wrong T0, shared labels may be wrong too.
-        ia, ib = match_indices(p_means, p_covs, np.full(p_labels.shape, -1), pts, covs,
-                               np.full(q_labels.shape, -2), gate)
+        if margin > 0:
+            ia, ib = unambiguous_pairs(p_means, p_covs, pts, covs, gate, margin)
+        else:
+            ia, ib = match_indices(p_means, p_covs, np.full(p_labels.shape, -1), pts, covs,
+                                   np.full(q_labels.shape, -2), gate)
     if ia.size == 0:
         return T0
     T, _ = solve_rigid(T0, p_means[ia], q_means[ib], p_covs[ia], q_covs[ib],

@@ -54,6 +54,33 @@ def match_indices(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
     return ia[rows[ok]], ib[cols[ok]]
 
 
+def unambiguous_pairs(means_a: np.ndarray, covs_a: np.ndarray, means_b: np.ndarray,
+                      covs_b: np.ndarray, gate: float, margin: float
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (ia, ib) of the pairs of landmarks within ``gate`` (Mahalanobis,
+    chi-square) each of which is the other's nearest, by ``margin`` in d2 over any other
+    candidate of either: where a landmark has two candidates about as near, no
+    assignment can tell which is right.
+
+    means_* : shape (A, 2) / (B, 2);  covs_* : shape (A, 2, 2) / (B, 2, 2)
+    ->  two int arrays, shape (P,), ``ia`` ascending
+    """
+    if len(means_a) == 0 or len(means_b) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    S_inv, _ = inv2(covs_a[:, None] + covs_b[None, :])
+    d2 = mahalanobis2(means_a[:, None, :] - means_b[None, :, :], S_inv)  # (A, B)
+    ia = np.arange(len(means_a))
+    ib = np.argmin(d2, axis=1)
+    best = d2[ia, ib]
+    mutual = np.argmin(d2, axis=0)[ib] == ia
+    # the runner-up of each row and of each column, +inf where there is none
+    row2 = np.partition(d2, 1, axis=1)[:, 1] if d2.shape[1] > 1 else np.full(len(ia), np.inf)
+    col2 = (np.partition(d2, 1, axis=0)[1] if d2.shape[0] > 1
+            else np.full(d2.shape[1], np.inf))[ib]
+    keep = mutual & (best < gate) & (row2 - best >= margin) & (col2 - best >= margin)
+    return ia[keep], ib[keep]
+
+
 def match_maps(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
                means_b: np.ndarray, covs_b: np.ndarray, labels_b: np.ndarray,
                gate: float, compiled: bool = False) -> np.ndarray:

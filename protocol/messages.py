@@ -157,6 +157,8 @@ class AgentConfig(Validated):
     encoding: str = scalar(str, choices=ENCODINGS, default="full")  # of consensus messages
     # chance that a landmark in range and view is measured at a timestep
     detect_prob: float = scalar(float, low=1e-9, high=1.0, default=1.0)
+    # d2 margin of a landmark pair that fixes a neighbour's frame (0: any assigned pair)
+    frame_margin: float = scalar(float, low=0.0, default=0.0)
 
     def check(self, dims: dict[str, int]) -> None:
         if self.gate_new < self.gate_known:

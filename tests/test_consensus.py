@@ -23,7 +23,14 @@ from agents.consensus import (
     state_change,
     weight_consensus_weights,
 )
-from agents.global_association import duplicate_slots, match_maps, relabel, unify, unshared
+from agents.global_association import (
+    duplicate_slots,
+    match_maps,
+    relabel,
+    unambiguous_pairs,
+    unify,
+    unshared,
+)
 from agents.particles import ParticleSet, width_of
 from tests.factories import random_particles
 
@@ -328,3 +335,20 @@ def test_compiled_missing_landmark_search_gives_the_numpy_reference_result(
     new = {(i, int(lab)) for i in range(mine.n) for lab in reference.labels[i]
            if lab >= 0 and lab not in mine.labels[i]}
     assert new <= offered and (gate is not None or new == offered)
+
+
+def test_a_pair_is_unambiguous_only_when_it_beats_every_rival_by_the_margin() -> None:
+    """Unit covariances (S = 2 I): a's landmark 0 has b's 0 at d2 0 and b's 1 at d2
+    0.5 * 1.5^2 = 1.125, so it is paired below a margin of 1.125 and not above; a's
+    landmark 1 stands alone with b's 2. A pair beyond the gate is never kept."""
+    a = np.array([[0.0, 0.0], [20.0, 0.0]])
+    b = np.array([[0.0, 0.0], [1.5, 0.0], [20.5, 0.0]])
+    ca, cb = np.tile(np.eye(2), (2, 1, 1)), np.tile(np.eye(2), (3, 1, 1))
+    for margin, pairs in ((1.0, [(0, 0), (1, 2)]), (1.2, [(1, 2)])):
+        ia, ib = unambiguous_pairs(a, ca, b, cb, 9.21, margin)
+        assert list(zip(ia.tolist(), ib.tolist(), strict=True)) == pairs, margin
+        ib, ia = unambiguous_pairs(b, cb, a, ca, 9.21, margin)  # the rival on the other side
+        assert sorted(zip(ia.tolist(), ib.tolist(), strict=True)) == pairs, margin
+    ia, ib = unambiguous_pairs(a, ca, b, cb, 0.1, 1.0)  # b's 2 is at d2 0.125
+    assert list(zip(ia.tolist(), ib.tolist(), strict=True)) == [(0, 0)]
+    assert unambiguous_pairs(a, ca, b[:0], cb[:0], 9.21, 1.0)[0].size == 0

@@ -530,6 +530,23 @@ def test_unknown_association_keeps_the_landmarks_the_camera_rarely_measures(
     assert coverage[0.2] >= 18 and coverage[1.0] <= 12, coverage
 
 
+def test_frames_fixed_only_by_unambiguous_landmarks_let_consensus_map_the_clusters(
+        tmp_path: Path) -> None:
+    """Dataset 6's landmarks stand in clusters 0.18-0.25 m apart. Fixing a neighbour's
+    frame with every pair a one-to-one assignment makes among them turns the frame;
+    with the dataset's ``frame_margin`` (1) only pairs nothing else matches count
+    (seed 1: 49 landmarks matched over the five robots' maps against 35)."""
+    s = dataset_scenario(EXCERPT, association="unknown", method="posterior")
+    assert s.consensus.frame_margin == 1.0
+    coverage = {}
+    for margin in (1.0, 0.0):
+        run = dataclasses.replace(s, consensus=dataclasses.replace(s.consensus,
+                                                                   frame_margin=margin))
+        robots = simulate(run, tmp_path / str(margin))["robots"].values()
+        coverage[margin] = sum(r["coverage"] for r in robots)
+    assert coverage[1.0] >= 44 and coverage[0.0] <= 40, coverage
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not FULL.is_dir(), reason=f"MRCLAM Dataset 6 not at {FULL}")
 def test_the_full_dataset_6_replays_with_known_association(tmp_path: Path) -> None:

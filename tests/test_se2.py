@@ -206,6 +206,30 @@ def test_fuse_transform_follows_shared_landmarks_against_a_loose_prior() -> None
                           True, 9.21) is T0
 
 
+def test_fuse_transform_with_a_margin_uses_only_landmarks_nothing_else_matches() -> None:
+    """Unknown association: of landmarks standing in twins 0.2 m apart, a neighbour's
+    estimates (here swapped and 0.3 m off) cannot say which is which. The one-to-one
+    assignment pairs them anyway and they pull the transform off; with a margin only
+    the lone landmarks fix it, and a map of twins alone leaves the prior."""
+    T_true = np.array([4.0, -3.0, 0.3])
+    lone = np.array([[-15.0, -15.0], [-15.0, 15.0], [15.0, -15.0], [15.0, 15.0], [0.0, 18.0]])
+    centres = np.array([[-6.0, 0.0], [6.0, 0.0], [0.0, -8.0], [0.0, 6.0]])
+    twins = (centres[:, None, :] + [[0.0, 0.0], [0.2, 0.0]]).reshape(-1, 2)
+    seen_twins = twins.reshape(-1, 2, 2)[:, ::-1].reshape(-1, 2) + np.array([0.3, 0.0])
+    theirs = np.concatenate([lone, seen_twins])
+    mine = transform_points(T_true, np.concatenate([lone, twins]))
+    covs = np.tile(np.eye(2) * 0.01, (len(mine), 1, 1))
+    labels = np.arange(len(mine))
+    T0 = T_true + np.array([0.5, -0.5, np.deg2rad(2)])
+    loose = np.diag([4.0, 4.0, np.deg2rad(10) ** 2])
+    both = ((mine, covs, labels), (theirs, covs, labels))
+    assert not close_pose(fuse_transform(T0, loose, *both, False, 9.21), T_true, 0.05)
+    assert close_pose(fuse_transform(T0, loose, *both, False, 9.21, margin=1.0), T_true, 1e-3)
+    k = len(lone)
+    only_twins = ((mine[k:], covs[k:], labels[k:]), (theirs[k:], covs[k:], labels[k:]))
+    assert fuse_transform(T0, loose, *only_twins, False, 9.21, margin=1.0) is T0
+
+
 def test_transform_evidence_accumulates_until_ready() -> None:
     P = np.diag([1.0, 1.0, (3 * ADOPT_SIGMA_HEADING) ** 2])
     exact = 1e-12 * np.eye(3)  # the detection noise alone

@@ -183,6 +183,8 @@ BAD = [
      "[consensus] iterations: expected an integer in [1, 1000], got 0"),
     ("[consensus]\ntolerance = -1e-3\n" + ROBOT,
      "[consensus] tolerance: expected a number >= 0, got -0.001"),
+    ("[consensus]\nframe_margin = -1\n" + ROBOT,
+     "[consensus] frame_margin: expected a number >= 0, got -1"),
     ("[consensus]\nmap_gate = -1\n" + ROBOT, "[consensus] map_gate: expected a number > 0, got -1"),
     ('association = "maybe"\n' + ROBOT,
      'association: expected one of "known", "unknown", got "maybe"'),
@@ -352,7 +354,8 @@ def _full() -> Scenario:
                  'resampler = "stratified"\ngate_known = 1\ngate_new = 1\n'
                  "[evaluation]\nmatch_gate = 0.1\n"
                  '[consensus]\nmethod = "no-consensus"\niterations = 1000\ntolerance = 0\n'
-                 "map_gate = 3.3\n" + TWO_ROBOTS + "waypoints = [[1, 2], [3.25, 4]]\nloops = 3\n"
+                 "map_gate = 3.3\nframe_margin = 2.5\n" + TWO_ROBOTS
+                 + "waypoints = [[1, 2], [3.25, 4]]\nloops = 3\n"
                  "[[drops]]\nlink = [2, 1]\nstart = 0\nend = 1e-3\n"
                  "[[drops]]\nlink = [1]\nstart = 10\nend = 20\n")
 

@@ -54,6 +54,8 @@ MRCLAM_SIGMA_BEARING_DEG = 2.0
 # Dataset 6, first 300 s: of the landmarks within 0.9 of the range and 0.45 of the
 # field of view from a robot's true pose, 19 % are measured at a timestep (8-32 % by robot)
 MRCLAM_DETECT_PROB = 0.2
+# Dataset 6's landmarks stand in clusters, 0.18-0.25 m apart (see ConsensusSpec)
+MRCLAM_FRAME_MARGIN = 1.0
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
@@ -310,6 +312,10 @@ class ConsensusSpec:
     tolerance: float = _rule(1e-3, _Real(0))
     map_gate: float = _rule(9.21, _Real(0, low_open=True))
     encoding: str = _rule("full", _Choice(ENCODINGS))
+    # unknown association, adopting a neighbour's frame: the d2 margin by which a pair of
+    # landmarks must beat every other pair of either to help fix the transform (0: the
+    # pairs of the one-to-one assignment, ambiguous or not)
+    frame_margin: float = _rule(0.0, _Real(0))
 
 
 @dataclass(frozen=True)
@@ -378,6 +384,8 @@ DATASET_DEFAULTS: dict[str, dict[str, Any]] = {
                    "sigma_bearing_deg": MRCLAM_SIGMA_BEARING_DEG},
         # landmarks stand 0.15-0.3 m apart in places
         "evaluation": {"match_gate": 1.0},
+        # so a neighbour's frame is fixed only with landmark pairs nothing else matches
+        "consensus": {"frame_margin": MRCLAM_FRAME_MARGIN},
     },
 }
 """Defaults of a dataset scenario, by kind: what its file does not give."""

@@ -82,7 +82,7 @@ def agent_config(s: Scenario, run: str, robot: int) -> AgentConfig:
         detect_sigma_heading=math.radians(s.detect.sigma_heading_deg),
         gate_known=s.filter.gate_known, gate_new=s.filter.gate_new,
         map_gate=s.consensus.map_gate, proposal=s.filter.proposal,
-        encoding=s.consensus.encoding)
+        encoding=s.consensus.encoding, frame_margin=s.consensus.frame_margin)
 
 
 def _rngs(seed: int, robot: int) -> list[np.random.Generator]:
