@@ -32,6 +32,17 @@ def unshared(labels_a: np.ndarray, labels_b: np.ndarray, compiled: bool = False
     return np.nonzero(~same.any(axis=1))[0], np.nonzero(~same.any(axis=0))[0]
 
 
+def pairwise_d2(means_a: np.ndarray, covs_a: np.ndarray, means_b: np.ndarray,
+                covs_b: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distance of every landmark of ``a`` to every one of ``b``
+    under the sum of their covariances.
+
+    means_* : shape (A, 2) / (B, 2);  covs_* : shape (A, 2, 2) / (B, 2, 2)  ->  (A, B)
+    """
+    S_inv, _ = inv2(covs_a[:, None] + covs_b[None, :])
+    return mahalanobis2(means_a[:, None, :] - means_b[None, :, :], S_inv)
+
+
 def match_indices(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
                   means_b: np.ndarray, covs_b: np.ndarray, labels_b: np.ndarray,
                   gate: float, compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -45,9 +56,7 @@ def match_indices(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
     ia, ib = unshared(labels_a, labels_b, compiled)
     if ia.size == 0 or ib.size == 0:
         return ia[:0], ib[:0]
-    d = means_a[ia, None, :] - means_b[None, ib, :]
-    S_inv, _ = inv2(covs_a[ia, None] + covs_b[None, ib])
-    d2 = mahalanobis2(d, S_inv)
+    d2 = pairwise_d2(means_a[ia], covs_a[ia], means_b[ib], covs_b[ib])
     cost = np.where(d2 < gate, d2, _FAR)
     rows, cols = linear_sum_assignment(cost)
     ok = cost[rows, cols] < _FAR
@@ -58,26 +67,25 @@ def unambiguous_pairs(means_a: np.ndarray, covs_a: np.ndarray, means_b: np.ndarr
                       covs_b: np.ndarray, gate: float, margin: float
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Indices (ia, ib) of the pairs of landmarks within ``gate`` (Mahalanobis,
-    chi-square) each of which is the other's nearest, by ``margin`` in d2 over any other
-    candidate of either: where a landmark has two candidates about as near, no
-    assignment can tell which is right.
+    chi-square) whose d2 is at least ``margin`` (> 0) below that of every other pair of
+    either landmark: where a landmark has two candidates about as near, no assignment
+    can tell which is right.
 
     means_* : shape (A, 2) / (B, 2);  covs_* : shape (A, 2, 2) / (B, 2, 2)
     ->  two int arrays, shape (P,), ``ia`` ascending
     """
     if len(means_a) == 0 or len(means_b) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    S_inv, _ = inv2(covs_a[:, None] + covs_b[None, :])
-    d2 = mahalanobis2(means_a[:, None, :] - means_b[None, :, :], S_inv)  # (A, B)
+    d2 = pairwise_d2(means_a, covs_a, means_b, covs_b)  # (A, B)
     ia = np.arange(len(means_a))
     ib = np.argmin(d2, axis=1)
     best = d2[ia, ib]
-    mutual = np.argmin(d2, axis=0)[ib] == ia
-    # the runner-up of each row and of each column, +inf where there is none
+    # The runner-up of each row and of each column (+inf where there is none); a pair
+    # that beats both by the margin is its row's and its column's minimum.
     row2 = np.partition(d2, 1, axis=1)[:, 1] if d2.shape[1] > 1 else np.full(len(ia), np.inf)
     col2 = (np.partition(d2, 1, axis=0)[1] if d2.shape[0] > 1
             else np.full(d2.shape[1], np.inf))[ib]
-    keep = mutual & (best < gate) & (row2 - best >= margin) & (col2 - best >= margin)
+    keep = (best < gate) & (row2 - best >= margin) & (col2 - best >= margin)
     return ia[keep], ib[keep]
 
 

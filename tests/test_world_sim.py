@@ -201,8 +201,7 @@ def test_observation_field_of_view() -> None:
 
 def test_a_sensor_that_misses_measures_that_share_of_what_it_sees() -> None:
     """``detect_prob`` 0.5: about half the landmarks in view are measured at each
-    timestep, each by its own draw; the noise of those measured is drawn as at 1, so
-    at 1 nothing else changes."""
+    timestep, each by its own draw, never one out of view."""
     text = ('association = "known"\nsteps = 200\n' + QUIET + LANDMARKS
             + robot(1, 10.0, 20.0, HALF_PI, "[[10.0, 40.0], [30.0, 40.0]]", loops=5))
     full = [st.sensor[1].obs_ids.tolist() for st in run(World(scenario(text), "r"))]
