@@ -13,8 +13,10 @@ reports they published before (``History``): a recorder started again with
 ``--resume`` on the same folder fills in the rows it missed, and writes none twice.
 It stops when the world's token vanishes (the world leaves after the final
 timestep's reports, or died), once the world and every agent that was still there
-have sent their traffic (at most ``STATS_GRACE_S`` later: a token may vanish before
-the last message of its process arrives); then it writes the summary.
+have sent their traffic; then it writes the summary. A process's traffic is awaited
+for at most ``STATS_GRACE_S`` after its token vanished (or, for an agent still there,
+the world's): a token may vanish before the last message of its process arrives, so
+an agent seen leaving shortly before the world is awaited too.
 """
 
 from __future__ import annotations
@@ -85,7 +87,7 @@ class RecordProcess:
         self._early: list[Callable[[Recorder], None]] = []  # calls until the world info
         self._agents: set[int] = set()  # alive now
         self._stats_in: set[tuple[str, int]] = set()  # (role, sender) whose stats came
-        self._awaited: set[tuple[str, int]] = set()  # stats expected once the world left
+        self._due: dict[tuple[str, int], float] = {}  # (role, sender) -> stats awaited until
         self._world_seen = False
         self._world_gone_at: float | None = None
         self._started: float | None = None
@@ -131,8 +133,8 @@ class RecordProcess:
     def _finished(self) -> bool:
         if self._world_gone_at is None:
             return False
-        return (self._awaited <= self._stats_in
-                or time.monotonic() > self._world_gone_at + STATS_GRACE_S)
+        now = time.monotonic()
+        return all(key in self._stats_in or now > due for key, due in self._due.items())
 
     def _close(self) -> dict[str, Any] | None:
         if self.recorder is None and self._out is not None:
@@ -162,13 +164,15 @@ class RecordProcess:
             elif not ev.alive:
                 # the world and every agent still here send their stats as they leave
                 self._world_gone_at = time.monotonic()
-                self._awaited = {(WORLD, 0)} | {(AGENT, k) for k in self._agents}
+                for key in [(WORLD, 0), *((AGENT, k) for k in self._agents)]:
+                    self._due[key] = self._world_gone_at + STATS_GRACE_S
         elif ev.alive:
             self._agents.add(ev.ident)
             if self.recorder is not None:
                 self._ask_reports(ev.ident)
         else:
             self._agents.discard(ev.ident)
+            self._due[(AGENT, ev.ident)] = time.monotonic() + STATS_GRACE_S
 
     def _fetch_info(self) -> None:
         try:
