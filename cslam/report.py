@@ -137,12 +137,13 @@ def _link(path: Path, out: Path) -> str:
 
 
 def _runs_table(runs: Sequence[Run], out: Path) -> list[str]:
-    rows = [[run.label, f"`{_link(run.folder, out)}`", run.method,
+    rows = [[run.label, f"`{_link(run.folder, out)}`", run.scenario or "-",
+             run.association or "-", run.method,
              str(run.iterations) if run.iterates else "-",
              str(run.seed if run.seed is not None else "-"), str(run.timesteps),
              "yes" if run.finished else "no (no summary.json)"] for run in runs]
-    return _table(["run", "folder", "method", "iterations", "seed", "timesteps", "finished"],
-                  rows, text_columns=3)
+    return _table(["run", "folder", "scenario", "association", "method", "iterations",
+                   "seed", "timesteps", "finished"], rows, text_columns=5)
 
 
 def _drops_text(run: Run) -> str:

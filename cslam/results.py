@@ -72,6 +72,8 @@ class Run:
     drops: list[Period]
     landmarks: int | None
     summary: dict[str, Any] | None
+    scenario: str | None = None  # scenario.toml's name
+    association: str | None = None  # "known" or "unknown", from scenario.toml
     label: str = ""
 
     @property
@@ -194,6 +196,11 @@ def _scenario(path: Path) -> dict[str, Any]:
         raise ReportError(f"{path}: cannot read: {err}") from None
 
 
+def _text(value: Any) -> str | None:
+    """A string setting of scenario.toml, or None where it is absent or not a string."""
+    return value if isinstance(value, str) else None
+
+
 def _step_at(time: float, period: float) -> int:
     """The first timestep at or after ``time`` seconds (the world applies a drop at the
     timesteps whose time lies in [start, end))."""
@@ -280,7 +287,8 @@ def load_run(folder: Path) -> Run:
               iterations=info.get("iterations") or consensus.get("iterations"),
               seed=info.get("seed", scenario.get("seed")), robots=robots, events=events,
               drops=[], landmarks=_landmark_count(folder / "maps" / "landmarks.csv"),
-              summary=summary)
+              summary=summary, scenario=_text(scenario.get("name")),
+              association=_text(scenario.get("association")))
     try:
         run.drops = drop_periods(events, scenario.get("drops", []), period, run.timesteps)
     except (KeyError, TypeError, ValueError) as err:

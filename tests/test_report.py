@@ -94,6 +94,24 @@ def test_overlay_of_two_runs_has_a_row_per_run(runs: tuple[Path, Path],
     assert default_out(list(runs)) == runs[0].parent / "report"
 
 
+def runs_rows(md: Path) -> list[list[str]]:
+    """The rows of report.md's table of runs (after its header)."""
+    text = md.read_text().split("## Summary", 1)[0]
+    lines = [line for line in text.splitlines() if line.startswith("|")][2:]
+    return [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+
+
+def test_the_table_of_runs_names_each_runs_scenario_and_association(
+        runs: tuple[Path, Path], tmp_path: Path) -> None:
+    known = tmp_path / "known"
+    simulate(parse_scenario(scenario_text(robots=1, steps=5, method="single",
+                                          association="known"), "k.toml"), known)
+    md = write_report([runs[1], known], tmp_path / "out")
+    assert [[r[0], *r[2:5]] for r in runs_rows(md)] == [
+        ["single seed 1 (single)", "small", "unknown", "single"],
+        ["single seed 1 (known)", "small", "known", "single"]]
+
+
 def test_same_method_twice_is_told_apart_by_folder(runs: tuple[Path, Path],
                                                    tmp_path: Path) -> None:
     md = write_report([runs[1], runs[1]], tmp_path / "twice")
