@@ -62,8 +62,10 @@ from protocol import (
 )
 from protocol.messages import frame_id, unchecked
 
-# Unknown association: a landmark is handed to neighbours once seen this often, so that
-# tentative (possibly spurious) landmarks stay local until confirmed.
+# Unknown association: a landmark is handed to neighbours once its existence count
+# reaches this, so that tentative (possibly spurious) landmarks stay local until
+# confirmed: three sightings where a sighting counts 1 (detect_prob 2/3 or more), two at
+# 0.5, one at 0.4 or less, where it counts 3 or more (see the README on Dataset 6).
 SHARE_MIN_COUNT = 3
 
 # Reasons of rejected messages a report carries at most (all are counted): a flood of

@@ -23,7 +23,13 @@ from agents.se2 import compose
 from cslam.driver import LocalNetwork
 from protocol import ConsensusMsg, Report, SensorData, decode, encode
 from protocol.messages import FRAME_STRIDE, frame_id, frame_origin
-from tests.factories import agent_config, scenario_text, sensor_data
+from tests.factories import (
+    agent_config,
+    consensus_msg,
+    random_particles,
+    scenario_text,
+    sensor_data,
+)
 from world.scenario import parse_scenario
 from world.simulation import World
 
@@ -170,6 +176,22 @@ def test_messages_that_arrive_before_the_sensor_data_are_used() -> None:
     msgs = [decode(s.payload) for s in only(out, CONSENSUS)]
     # Iteration 1 was completed with b's early message: a is already at iteration 2.
     assert [m.iteration for m in msgs] == [1, 2]
+
+
+@pytest.mark.parametrize("detect_prob", [1.0, 0.2])
+def test_a_neighbours_landmark_is_taken_once_its_count_reaches_three(
+        detect_prob: float) -> None:
+    # Three sightings at detect_prob 1; at 0.2, where a sighting counts 8, one (a count
+    # of 2 there is a landmark seen once and then missed 6 times).
+    below, enough = 2, 3 if detect_prob == 1.0 else 8
+    agent = Agent(agent_config(robot=1, detect_prob=detect_prob, iterations=1))
+    sense(agent, 0, nbrs=(2,), n_obs=0)
+    theirs = random_particles(n=25, m=2, seed=3)
+    theirs.labels = np.tile(np.array([100, 101], np.int64), (25, 1))
+    theirs.counts = np.tile(np.array([below, enough], np.int16), (25, 1))
+    msg = consensus_msg(theirs, sender=2, t=0, iteration=1, frame=agent.frame)
+    report_of(agent.handle(Received(CONSENSUS, 2, encode(msg)), 0.0))
+    assert set(agent.ps.labels[agent.ps.labels >= 0].tolist()) == {101}
 
 
 def test_the_single_method_never_communicates() -> None:
