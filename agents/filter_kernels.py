@@ -160,15 +160,20 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
 
     poses : (N, 3);  means : (N, C, 2);  covs : (N, C, 2, 2);  cols : (W,) slots;
     valid : (N, W);  obs : (Z, 2)  ->  slot (N, Z) (-1: none), gated (N, Z),
-    min d2 (N, Z), near (N, W)
+    min d2 (N, Z) (exact up to the larger gate, beyond it only known to exceed it),
+    near (N, W)
     """
     n, w_count, z_count = poses.shape[0], cols.shape[0], obs.shape[0]
     slot = np.full((n, z_count), -1, dtype=np.int64)
     gated = np.zeros((n, z_count), dtype=np.bool_)
     min_d2 = np.full((n, z_count), np.inf)
     near = np.zeros((n, w_count), dtype=np.bool_)
-    # Per candidate: predicted range and bearing, S^-1 and log|S|.
-    pred = np.empty((w_count, 6))
+    # A pair whose range innovation alone puts d2 beyond both gates is skipped: d2 is
+    # at least the smallest eigenvalue of S^-1 times nu_r^2 (the margin covers rounding).
+    beyond = max(gate_known, gate_new) * (1.0 + 1e-9) + 1e-12
+    # Per candidate: predicted range and bearing, S^-1, log|S| and S^-1's smallest
+    # eigenvalue.
+    pred = np.empty((w_count, 7))
     # The gated pairs of one particle, in (observation, candidate) order.
     pair_score = np.empty(w_count * z_count)
     pair_z = np.empty(w_count * z_count, dtype=np.int64)
@@ -194,12 +199,18 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
             pred[k, 0], pred[k, 1] = r, _wrap_mod(math.atan2(dy, dx) - pth)
             pred[k, 2], pred[k, 3], pred[k, 4] = s11 / det, -s01 / det, s00 / det
             pred[k, 5] = math.log(det)
+            half = 0.5 * (pred[k, 2] - pred[k, 4])
+            top = 0.5 * (pred[k, 2] + pred[k, 4]) + math.sqrt(half * half
+                                                              + pred[k, 3] * pred[k, 3])
+            pred[k, 6] = 1.0 / (det * top)  # det(S^-1) / its largest: no cancellation
         m = 0
         for j in range(z_count):
             for k in range(w_count):
                 if not valid[i, k]:
                     continue
                 nu_r = obs[j, 0] - pred[k, 0]
+                if pred[k, 6] * nu_r * nu_r > beyond:
+                    continue
                 nu_b = _wrap_mod(obs[j, 1] - pred[k, 1])
                 d2 = (pred[k, 2] * nu_r * nu_r + 2.0 * pred[k, 3] * nu_r * nu_b
                       + pred[k, 4] * nu_b * nu_b)

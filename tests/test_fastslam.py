@@ -364,12 +364,14 @@ def test_compiled_kernels_give_the_numpy_reference_results(model: str) -> None:
         np.testing.assert_allclose(a.covs, b.covs, atol=1e-6)
 
 
-@pytest.mark.parametrize("gate_new", [None, 60.0])
+@pytest.mark.parametrize(("gate_known", "gate_new"), [(None, None), (None, 60.0), (30.0, None)])
 def test_compiled_unknown_gating_gives_the_numpy_reference_association(
-        gate_new: float | None) -> None:
+        gate_known: float | None, gate_new: float | None) -> None:
     """The compiled gating of unknown association against the numpy one, at every
     timestep of a run (advanced with numpy): the same slots, new landmarks and
-    near-candidates (a wide ``gate_new`` puts many candidates between the gates)."""
+    near-candidates (a wide ``gate_new`` puts many candidates between the gates; a
+    ``gate_known`` wider than ``gate_new`` leaves none there, and the kernel's skip of
+    pairs beyond the gates must then go by the wider)."""
     from agents import kernels
 
     if not kernels.AVAILABLE:
@@ -381,6 +383,8 @@ def test_compiled_unknown_gating_gives_the_numpy_reference_association(
     assert compiled.kernels and not compiled.known
     if gate_new is not None:
         compiled = replace(compiled, gate_new=gate_new)
+    if gate_known is not None:
+        compiled = replace(compiled, gate_known=gate_known)
     numpy_only = replace(compiled, kernels=False)
     ps, rng = ParticleSet.empty(30), np.random.default_rng(5)
     associated = near = 0
