@@ -504,7 +504,7 @@ def run_bench(quick: bool) -> dict[str, Any]:
           f"{shown(stats(run_walls), ' s', 1)} from the first timestep to the last; "
           f"real-time factor {result['realtime_factor']:.1f} (target >= 10), "
           f"{result['realtime_factor_with_startup']:.1f} with start-up", flush=True)
-    steps, repeats = (30, 1) if quick else (150, 3)
+    steps, repeats = (90, 2) if quick else (150, 3)
     print("cslam run vs robot count (lock-step), separate teams of 4 (teams*): wall s per "
           "timestep", flush=True)
     teams = scaling(TEAMS, steps, repeats)
