@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -71,13 +72,30 @@ def add_bench_arguments(p: argparse.ArgumentParser) -> None:
                    "next to the JSON file, .png)")
 
 
+def writable(path: Path, option: str) -> None:
+    """Raise ``UserError`` unless ``path`` can be written: checked before the bench, so
+    that minutes of measuring are not lost to a mistyped folder."""
+    from cslam.cli import UserError
+
+    folder = path.parent
+    if path.is_dir():
+        raise UserError(f"{option} {path}: is a folder; name a file")
+    if not folder.is_dir():
+        raise UserError(f"{option} {path}: no folder {folder}; create it or choose another")
+    if not os.access(folder, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise UserError(f"{option} {path}: not writable; choose another file")
+
+
 def bench(args: argparse.Namespace) -> int:
     from cslam.measure import run_bench
 
     path = args.json or Path("bench.json")
+    png = args.png or path.with_suffix(".png")
+    writable(path, "--json")
+    writable(png, "--png")
     result = run_bench(args.quick)
     path.write_text(json.dumps(result, indent=2))
-    png = scaling_figure(result, args.png or path.with_suffix(".png"))
+    png = scaling_figure(result, png)
     print(f"figures in {path} and {png}")
     return 0
 

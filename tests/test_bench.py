@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from cslam.bench import scaling_figure
 from cslam.measure import (
@@ -62,3 +65,19 @@ def test_separate_runs_at_once_are_timed_per_timestep() -> None:
     # A timestep of two paper runs at once takes some 0.015 s here, 20 of them 0.3 s.
     s = simultaneous(2, "paper", steps=20, repeats=1)
     assert 0.0 < s["min"] <= s["median"] <= s["max"] < 0.1
+
+
+@pytest.mark.parametrize(("args", "line"), [
+    (["--json", "{tmp}/no/b.json"], "--json {tmp}/no/b.json: no folder {tmp}/no; create it "
+                                     "or choose another"),
+    (["--json", "{tmp}"], "--json {tmp}: is a folder; name a file"),
+    (["--json", "{tmp}/b.json", "--png", "{tmp}/no/b.png"],
+     "--png {tmp}/no/b.png: no folder {tmp}/no; create it or choose another"),
+])
+def test_a_bench_that_could_not_write_its_figures_stops_before_measuring(
+        tmp_path: Path, args: list[str], line: str) -> None:
+    done = subprocess.run([sys.executable, "-m", "cslam", "bench", "--quick",
+                           *(a.format(tmp=tmp_path) for a in args)],
+                          capture_output=True, text=True, timeout=60)
+    assert (done.returncode, done.stdout) == (2, "")  # nothing measured, nothing printed
+    assert done.stderr == f"cslam: error: {line.format(tmp=tmp_path)}\n"
