@@ -30,6 +30,7 @@ if TYPE_CHECKING:
 EXIT_USAGE = 2
 MAX_ROBOT_ID = 1 << 20  # as in the messages
 EXIT_INTERRUPTED = 130
+WRITES_TIMESTEPS = {"sim", "run", "compare"}  # commands whose Ctrl-C keeps what finished
 
 
 class UserError(Exception):
@@ -584,7 +585,9 @@ def launch(func: Callable[[argparse.Namespace], int], args: argparse.Namespace) 
         print(f"cslam: error: {err}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print("cslam: interrupted; finished timesteps are written", file=sys.stderr)
+        done = ("; finished timesteps are written"
+                if getattr(args, "command", None) in WRITES_TIMESTEPS else "")
+        print(f"cslam: interrupted{done}", file=sys.stderr)
         return EXIT_INTERRUPTED
 
 

@@ -287,3 +287,15 @@ def test_compare_figures_of_baselines_only(tmp_path: Path) -> None:
     paths = write_compare_figures([_row("single", "", 1.3, 0.1)], tmp_path)
     assert len(paths) == 2
     assert write_compare_figures([], tmp_path) == []
+
+
+@pytest.mark.parametrize(("command", "line"), [
+    ("report", "cslam: interrupted\n"), ("bench", "cslam: interrupted\n"),
+    ("sim", "cslam: interrupted; finished timesteps are written\n")])
+def test_ctrl_c_says_what_was_kept_only_where_timesteps_are_written(
+        command: str, line: str, capsys: pytest.CaptureFixture[str]) -> None:
+    def interrupted(args: argparse.Namespace) -> int:
+        raise KeyboardInterrupt
+
+    assert launch(interrupted, argparse.Namespace(command=command)) == 130
+    assert capsys.readouterr().err == line
