@@ -16,10 +16,13 @@ import sys
 import tempfile
 import time
 import uuid
+from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Self
+
+from protocol.bus import BusEvent
 
 Robot = tuple[int, tuple[float, float, float], list[tuple[float, float]]]
 
@@ -50,6 +53,45 @@ def write_scenario(path: Path, robots: list[Robot], steps: int = 30, seed: int =
     path.write_text("\n".join(lines))
     return path
 
+
+
+class ScriptBus:
+    """A bus of run ``run`` for a process shell under test, without a network: ``next``
+    hands out ``events`` one per call (a number: nothing, for that many seconds), then
+    nothing; ``fetch`` answers ``fetched``; what is subscribed is kept in ``keys``, what
+    is published is dropped."""
+
+    def __init__(self, run: str, events: Sequence[BusEvent | float],
+                 fetched: bytes = b"") -> None:
+        self.run = run
+        self._events = deque(events)
+        self._fetched = fetched
+        self.keys: list[str] = []
+
+    def subscribe(self, key: str, channel: str) -> None:
+        self.keys.append(key)
+
+    def watch(self, role: str) -> None:
+        pass
+
+    def announce(self, role: str, ident: int) -> None:
+        pass
+
+    def fetch(self, key: str, timeout_s: float) -> bytes:
+        return self._fetched
+
+    def query(self, key: str, channel: str, params: dict[str, str]) -> None:
+        pass
+
+    def put(self, key: str, payload: bytes) -> None:
+        pass
+
+    def next(self, timeout_s: float | None) -> BusEvent | None:
+        ev = self._events.popleft() if self._events else timeout_s or 0.0
+        if isinstance(ev, float):
+            time.sleep(ev)
+            return None
+        return ev
 
 def new_run_id() -> str:
     """A run id no other test uses (it also names the run's processes)."""

@@ -9,8 +9,6 @@ import json
 import os
 import subprocess
 import sys
-import time
-from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +18,11 @@ from rich.console import Console
 from cslam.discovery import current_file, current_run, registered
 from cslam.live import Dashboard
 from protocol import ProtocolError, decode, encode
-from protocol.bus import BusEvent, Incoming, Presence
+from protocol.bus import Incoming, Presence
 from protocol.keys import control_key, parse_key, recorder_key
 from protocol.messages import Control, Metrics, RunEvent
 from protocol.session import SessionError
+from tests.runtime_support import ScriptBus
 from tests.test_dashboard import report
 
 I32 = np.int32
@@ -145,28 +144,6 @@ def test_a_record_whose_launcher_is_gone_is_stale_and_removed(runtime_dir: Path)
 # --- the dashboard fed from a bus -------------------------------------------------------
 
 
-class ListBus:
-    """A bus whose events are a list; it records what is subscribed."""
-
-    run = "dash"
-
-    def __init__(self, events: list[BusEvent]) -> None:
-        self._events = deque(events)
-        self.keys: list[str] = []
-
-    def subscribe(self, key: str, channel: str) -> None:
-        self.keys.append(key)
-
-    def watch(self, role: str) -> None:
-        pass
-
-    def next(self, timeout_s: float | None) -> BusEvent | None:
-        if self._events:
-            return self._events.popleft()
-        time.sleep(timeout_s or 0.0)
-        return None
-
-
 def incoming(channel: str, key: str, payload: bytes) -> Incoming:
     return Incoming(channel, parse_key(key), payload)
 
@@ -177,7 +154,7 @@ def event(record: dict) -> Incoming:
 
 
 def test_plain_output_shows_progress_lines_and_events() -> None:
-    bus = ListBus([
+    bus = ScriptBus("dash", [
         Presence("world", 0, True),
         incoming("report", "cslam/dash/agent/1/report",
                  encode(report(1, 7, "multi", ((2, 1, 0.8),), rejections=("2: bad",)))),

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import time
-from collections import deque
 from pathlib import Path
 
 import pytest
@@ -16,44 +15,10 @@ from protocol import encode
 from protocol.accounting import Ledger
 from protocol.bus import BusEvent, Incoming, Presence
 from protocol.keys import STATS, agent_key, parse_key, world_key
+from tests.runtime_support import ScriptBus
 from tests.test_recorder import world_info
 
 RUN = "r"  # the run of tests.test_recorder.world_info
-
-
-class ScriptBus:
-    """A bus that hands out ``events`` one per call of ``next`` (a number: nothing
-    for that many seconds), then nothing."""
-
-    run = RUN
-
-    def __init__(self, events: list[BusEvent | float]) -> None:
-        self._events = deque(events)
-
-    def subscribe(self, key: str, channel: str) -> None:
-        pass
-
-    def watch(self, role: str) -> None:
-        pass
-
-    def announce(self, role: str, ident: int) -> None:
-        pass
-
-    def fetch(self, key: str, timeout_s: float) -> bytes:
-        return encode(world_info())
-
-    def query(self, key: str, channel: str, params: dict[str, str]) -> None:
-        pass
-
-    def put(self, key: str, payload: bytes) -> None:
-        pass
-
-    def next(self, timeout_s: float | None) -> BusEvent | None:
-        ev = self._events.popleft() if self._events else timeout_s or 0.0
-        if isinstance(ev, float):
-            time.sleep(ev)
-            return None
-        return ev
 
 
 def stats(role: str, sender: int) -> Incoming:
@@ -66,7 +31,8 @@ def stats(role: str, sender: int) -> Incoming:
 def record_script(events: list[BusEvent | float], out: Path) -> tuple[dict, float]:
     """The summary the recorder writes from ``events``, and how long it took (s)."""
     began = time.monotonic()
-    RecordProcess(ScriptBus(events), out, lambda info: out).run()  # type: ignore[arg-type]
+    RecordProcess(ScriptBus(RUN, events, encode(world_info())), out,
+                  lambda info: out).run()  # type: ignore[arg-type]
     return json.loads((out / "summary.json").read_text()), time.monotonic() - began
 
 
