@@ -73,6 +73,12 @@ class Inbox:
         """The neighbours in the sensor data of timestep ``t`` (none if unknown)."""
         return self._nbrs.get(t, frozenset())
 
+    def refuses(self, sender: int, t: int) -> bool:
+        """Whether a message of timestep ``t`` from ``sender`` could only be dropped: its
+        sensor data of ``t`` came and does not list ``sender`` as a neighbour."""
+        nbrs = self._nbrs.get(t)
+        return nbrs is not None and sender not in nbrs
+
     def neighbours(self) -> dict[int, int]:
         """Every robot that is a neighbour at a timestep still open to messages, with the
         first such timestep: the consensus keys to subscribe to, and from when."""

@@ -1,12 +1,13 @@
 """The one-process driver: agents in one process, their bytes routed as the network
 would route them.
 
-A consensus message published by robot k is offered to every other robot; each robot's
-``Inbox`` delivers it under the same rules as in the agent process (only from a
-neighbour of that timestep, in step with the receiver's progress). Messages are offered
-in publication order. When no message is in flight and an agent still waits, nothing
-more can come: it gets its ``Deadline`` at once, as it would from the network after
-the deadline.
+A consensus message published by robot k is offered to every other robot that may take
+it (as the network brings it only to the robots subscribed to k's key, those that have
+k as a neighbour); each robot's ``Inbox`` delivers it under the same rules as in the
+agent process (only from a neighbour of that timestep, in step with the receiver's
+progress). Messages are offered in publication order. When no message is in flight
+and an agent still waits, nothing more can come: it gets its ``Deadline`` at once, as
+it would from the network after the deadline.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ class LocalNetwork:
         self.agents = {c.robot: Agent(c, deadline_s=float("inf"), clock=clock)
                        for c in configs}
         self._clock = clock
+        self._robots = sorted(self.agents)
         self._inboxes = {k: Inbox() for k in self.agents}
         self._queue: deque[tuple[int, Event | Envelope]] = deque()
         self.routed_bytes = 0
@@ -69,6 +71,8 @@ class LocalNetwork:
                 reports[rep.sender] = rep
             elif send.channel == CONSENSUS:
                 env = Envelope.of(robot, send.payload)
-                for j in sorted(self.agents):
-                    if j != robot:
+                # Not to the robots whose inbox would only drop it: offering every message
+                # to every robot made a timestep's routing quadratic in the team's size.
+                for j in self._robots:
+                    if j != robot and not self._inboxes[j].refuses(robot, env.t):
                         self._queue.append((j, env))

@@ -19,6 +19,7 @@ from agents.agent import (
     Received,
     Send,
 )
+from agents.inbox import Envelope, Inbox
 from agents.se2 import compose
 from cslam.driver import LocalNetwork
 from protocol import ConsensusMsg, Report, SensorData, decode, encode
@@ -219,6 +220,25 @@ def test_driver_delivers_only_to_current_neighbours() -> None:
             assert set(rep.peer_ids[rep.peer_bytes_recv > 0].tolist()) <= linked
     assert seen[1] == {2} and seen[2] == {1}  # robot 3 is never in their range
     assert seen[3] == set()
+
+
+def test_driver_offers_a_message_only_to_robots_whose_neighbour_sent_it(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # As the network brings it only to the subscribers of the sender's key; offering it
+    # to every robot gave the same results at a cost quadratic in the team's size.
+    from_neighbour: list[bool] = []
+    offer = Inbox.offer
+
+    def spy(inbox: Inbox, env: Envelope) -> None:
+        from_neighbour.append(env.sender in inbox.neighbours_at(env.t))
+        offer(inbox, env)
+
+    monkeypatch.setattr(Inbox, "offer", spy)
+    world = _small_world(3, steps=30)
+    net = LocalNetwork([world.agent_config(k) for k in world.robot_ids])
+    while (ws := world.step()) is not None:
+        net.step(ws.sensor)
+    assert len(from_neighbour) > 20 and all(from_neighbour)
 
 
 def test_two_robots_that_meet_merge_frames_and_maps() -> None:
