@@ -565,7 +565,8 @@ class Agent:
         theirs = (np.asarray(m.means[b, used], float), np.asarray(m.covs[b, used], float),
                   m.labels[b, used])
         T = fuse_transform(T0, P0, best_map(self.ps), theirs, self.params.known,
-                           self.config.map_gate, self.config.frame_margin)
+                           self.config.map_gate, self.config.frame_margin,
+                           compiled=self.params.kernels)
         mine_in_theirs = inverse(T)
         self.ps.transform(mine_in_theirs)
         self.frames.add(self.frame, frame, mine_in_theirs)

@@ -212,7 +212,8 @@ def detection_transform(my_pose: np.ndarray, my_cov: np.ndarray, their_pose: np.
 def fuse_transform(T0: np.ndarray, P0: np.ndarray,
                    mine: tuple[np.ndarray, np.ndarray, np.ndarray],
                    theirs: tuple[np.ndarray, np.ndarray, np.ndarray], known: bool,
-                   gate: float, margin: float = 0.0, rounds: int = 5) -> np.ndarray:
+                   gate: float, margin: float = 0.0, rounds: int = 5,
+                   compiled: bool = False) -> np.ndarray:
     """The transform T (the neighbour's frame in mine) that best agrees with both its
     prior estimate T0 (covariance P0: from a detection or the frame table) and the
     landmarks both maps hold: Gauss-Newton on
@@ -225,7 +226,7 @@ def fuse_transform(T0: np.ndarray, P0: np.ndarray,
     > 0 only pairs whose d2 is at least ``margin`` below that of every other pair of
     either landmark (``unambiguous_pairs``): in a map whose landmarks stand closer than
     their spread, an assignment pairs them at random and turns the frame. With none,
-    T0 is returned.
+    T0 is returned. ``compiled``: the assignment through ``agents.fusion_kernels``.
 
     mine, theirs : (means (A, 2), covs (A, 2, 2), labels (A,)), each in its own frame
     ->  shape (3,)
@@ -242,7 +243,7 @@ def fuse_transform(T0: np.ndarray, P0: np.ndarray,
             ia, ib = unambiguous_pairs(p_means, p_covs, pts, covs, gate, margin)
         else:
             ia, ib = match_indices(p_means, p_covs, np.full(p_labels.shape, -1), pts, covs,
-                                   np.full(q_labels.shape, -2), gate)
+                                   np.full(q_labels.shape, -2), gate, compiled)
     if ia.size == 0:
         return T0
     T, _ = solve_rigid(T0, p_means[ia], q_means[ib], p_covs[ia], q_covs[ib],

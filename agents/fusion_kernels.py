@@ -1,6 +1,6 @@
 """The consensus kernels (numba): label alignment, the landmark fusion in information
-form, the state change, the labels two maps do not share and a particle set's width,
-as loops over particles and slots. At a few dozen landmarks
+form, the state change, the labels two maps do not share, a particle set's width and
+the one-to-one assignment of global data association, as loops. At a few dozen landmarks
 per particle numpy spends most of its time between operations; these do the same
 arithmetic in one pass. ``agents.consensus`` keeps the numpy functions as the
 reference that tests compare these with. Import through ``agents.kernels.fusion``:
@@ -229,3 +229,71 @@ def unshared(labels_a: np.ndarray, labels_b: np.ndarray) -> tuple[np.ndarray, np
     labels of ``a`` that ``b`` lacks, and of those of ``b`` that ``a`` lacks, each
     ascending, by binary search.  labels_a : (A,);  labels_b : (B,)"""
     return _absent(labels_a, labels_b), _absent(labels_b, labels_a)
+
+
+@njit(cache=True)
+def _assign_wide(cost: np.ndarray) -> np.ndarray:
+    """For ``cost`` (R, C) with R <= C and finite entries: the column of each row in a
+    one-to-one assignment of least total cost, by shortest augmenting paths with dual
+    potentials (Jonker and Volgenant; Crouse, IEEE TAES 2016), one row at a time.
+    ->  int array, shape (R,)"""
+    nr, nc = cost.shape
+    u, v = np.zeros(nr), np.zeros(nc)
+    col_of, row_of = np.full(nr, -1), np.full(nc, -1)
+    for start in range(nr):
+        # Dijkstra over the reduced costs from the free row ``start`` to a free column.
+        shortest, via = np.full(nc, np.inf), np.full(nc, -1)
+        in_rows, in_cols = np.zeros(nr, np.bool_), np.zeros(nc, np.bool_)
+        left = np.arange(nc)[::-1].copy()  # the columns not yet reached
+        n_left, reach, i, sink = nc, 0.0, start, -1
+        while sink < 0:
+            in_rows[i] = True
+            best, at = np.inf, -1
+            for k in range(n_left):
+                j = left[k]
+                r = reach + cost[i, j] - u[i] - v[j]
+                if r < shortest[j]:
+                    via[j], shortest[j] = i, r
+                # on a tie, a free column: the path ends sooner
+                if shortest[j] < best or (shortest[j] == best and row_of[j] < 0):
+                    best, at = shortest[j], k
+            reach = best
+            j = left[at]
+            in_cols[j] = True
+            n_left -= 1
+            left[at] = left[n_left]
+            if row_of[j] < 0:
+                sink = j
+            else:
+                i = row_of[j]
+        # Potentials that keep every reduced cost >= 0 and the path's at 0.
+        u[start] += reach
+        for r_ in range(nr):
+            if in_rows[r_] and r_ != start:
+                u[r_] += reach - shortest[col_of[r_]]
+        for c_ in range(nc):
+            if in_cols[c_]:
+                v[c_] -= reach - shortest[c_]
+        j = sink  # flip the path's pairs
+        while True:
+            i = via[j]
+            row_of[j] = i
+            col_of[i], j = j, col_of[i]
+            if i == start:
+                break
+    return col_of
+
+
+@njit(cache=True)
+def assign(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``scipy.optimize.linear_sum_assignment`` of a finite ``cost`` (R, C): the rows
+    and columns of a one-to-one assignment of min(R, C) pairs of least total cost,
+    in ascending rows (on equal costs, the same pairs). Here because importing
+    ``scipy.optimize`` took a tenth of an agent process's start-up.
+    ->  two int arrays, shape (min(R, C),)"""
+    nr, nc = cost.shape
+    if nr <= nc:
+        return np.arange(nr), _assign_wide(cost)
+    rows = _assign_wide(cost.T.copy())  # the row of each column
+    order = np.argsort(rows)
+    return rows[order], order

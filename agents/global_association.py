@@ -9,7 +9,6 @@ two labels on both robots, so that the label tables converge by min-consensus (2
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from agents import kernels
 from agents.linalg import inv2, mahalanobis2
@@ -43,12 +42,27 @@ def pairwise_d2(means_a: np.ndarray, covs_a: np.ndarray, means_b: np.ndarray,
     return mahalanobis2(means_a[:, None, :] - means_b[None, :, :], S_inv)
 
 
+def assignment(cost: np.ndarray, compiled: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of the one-to-one assignment of least total cost, ascending rows:
+    ``scipy.optimize.linear_sum_assignment`` (the reference, imported only here: its
+    import took a tenth of an agent's start-up), or the same search compiled
+    (``compiled``, the same pairs).
+
+    cost : shape (R, C), finite  ->  two int arrays, shape (min(R, C),)
+    """
+    if compiled:
+        return kernels.fusion().assign(cost)
+    from scipy.optimize import linear_sum_assignment
+    return linear_sum_assignment(cost)
+
+
 def match_indices(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
                   means_b: np.ndarray, covs_b: np.ndarray, labels_b: np.ndarray,
                   gate: float, compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Indices (ia, ib) of landmarks judged the same, among those whose labels the other
     map lacks: a one-to-one assignment on the Mahalanobis distance, within ``gate``.
-    ``compiled``: the labels compared through ``agents.fusion_kernels``.
+    ``compiled``: the labels compared and the assignment solved through
+    ``agents.fusion_kernels`` (the same pairs).
 
     means_* : shape (A, 2) / (B, 2);  covs_* : shape (A, 2, 2) / (B, 2, 2);
     labels_* : shape (A,) / (B,);  gate : chi-square bound  ->  two int arrays, shape (P,)
@@ -58,7 +72,7 @@ def match_indices(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
         return ia[:0], ib[:0]
     d2 = pairwise_d2(means_a[ia], covs_a[ia], means_b[ib], covs_b[ib])
     cost = np.where(d2 < gate, d2, _FAR)
-    rows, cols = linear_sum_assignment(cost)
+    rows, cols = assignment(cost, compiled)
     ok = cost[rows, cols] < _FAR
     return ia[rows[ok]], ib[cols[ok]]
 

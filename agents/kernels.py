@@ -30,7 +30,7 @@ def slam() -> ModuleType:
 @cache
 def fusion() -> ModuleType:
     """``agents.fusion_kernels``: ``align_labels``, ``information``, ``fuse_add``,
-    ``fuse_finish``, ``state_change``, ``missing``, ``width``, ``unshared``."""
+    ``fuse_finish``, ``state_change``, ``missing``, ``width``, ``unshared``, ``assign``."""
     return importlib.import_module("agents.fusion_kernels")
 
 
@@ -80,3 +80,4 @@ def warm_up() -> None:
                           np.ones((n, c), np.int16), labels, np.arange(n, dtype=np.int32),
                           align)
     k.unshared(labels[0], labels[1])  # best maps are gathered: writable copies
+    k.assign(np.ones((1, 2)))

@@ -24,6 +24,7 @@ from agents.consensus import (
     weight_consensus_weights,
 )
 from agents.global_association import (
+    assignment,
     duplicate_slots,
     match_maps,
     relabel,
@@ -234,16 +235,38 @@ def test_posterior_pose_consensus_weighs_the_neighbours_estimate_by_its_uncertai
     np.testing.assert_allclose(posterior_consensus_poses(a, [v], self_w), a.poses)
 
 
-def test_match_maps_pairs_nearby_landmarks_one_to_one() -> None:
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+@settings(max_examples=300, deadline=None)
+@given(st.integers(1, 9), st.integers(1, 9), st.sampled_from(["real", "ties", "gated"]),
+       st.integers(0, 10_000))
+def test_the_compiled_assignment_gives_scipys_pairs(rows: int, cols: int, kind: str,
+                                                    seed: int) -> None:
+    from scipy.optimize import linear_sum_assignment
+    rng = np.random.default_rng(seed)
+    if kind == "real":
+        cost = rng.random((rows, cols))
+    elif kind == "ties":  # equal costs everywhere: the same pairs as scipy's, too
+        cost = rng.integers(0, 3, (rows, cols)).astype(float)
+    else:  # as match_indices: pairs beyond the gate cost 1e12
+        cost = rng.random((rows, cols)) * 9.0
+        cost = np.where(cost < 4.0, cost, 1e12)
+    want, got = linear_sum_assignment(cost), assignment(cost, compiled=True)
+    assert [x.tolist() for x in got] == [x.tolist() for x in want]
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_match_maps_pairs_nearby_landmarks_one_to_one(compiled: bool) -> None:
+    if compiled and not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
     means_a = np.array([[0.0, 0.0], [10.0, 0.0], [50.0, 50.0]])
     means_b = np.array([[0.3, 0.1], [10.2, -0.1], [10.4, 0.2], [-30.0, 0.0]])
     covs_a, covs_b = np.tile(np.eye(2) * 0.1, (3, 1, 1)), np.tile(np.eye(2) * 0.1, (4, 1, 1))
     pairs = match_maps(means_a, covs_a, np.array([1, 2, 3]), means_b, covs_b,
-                       np.array([11, 12, 13, 14]), gate=9.21)
+                       np.array([11, 12, 13, 14]), 9.21, compiled)
     assert sorted(map(tuple, pairs.tolist())) == [(1, 11), (2, 12)]
     # Labels already shared are not matched again.
     pairs = match_maps(means_a, covs_a, np.array([1, 2, 3]), means_b, covs_b,
-                       np.array([1, 12, 13, 14]), gate=9.21)
+                       np.array([1, 12, 13, 14]), 9.21, compiled)
     assert pairs.tolist() == [[2, 12]]
 
 

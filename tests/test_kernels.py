@@ -34,3 +34,13 @@ def test_a_new_process_loads_every_kernel_from_the_cache() -> None:
     assert jitted >= 8
     assert misses == 0
     assert hits >= 8
+
+
+def test_an_agent_process_starts_without_scipy_optimize() -> None:
+    # Importing it costs an agent a tenth of its start-up; the assignment it was for is
+    # compiled (agents.fusion_kernels.assign).
+    code = ("import sys, cslam.cli, agents.process; from agents import kernels; "
+            "kernels.warm_up(); print('scipy.optimize' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=600, check=True)
+    assert out.stdout.split() == ["False"]
