@@ -239,12 +239,14 @@ def _assign_wide(cost: np.ndarray) -> np.ndarray:
     ->  int array, shape (R,)"""
     nr, nc = cost.shape
     u, v = np.zeros(nr), np.zeros(nc)
-    col_of, row_of = np.full(nr, -1), np.full(nc, -1)
+    col_of, row_of = np.full(nr, -1, np.int64), np.full(nc, -1, np.int64)
+    shortest, via, left = np.empty(nc), np.empty(nc, np.int64), np.empty(nc, np.int64)
+    in_rows, in_cols = np.empty(nr, np.bool_), np.empty(nc, np.bool_)
     for start in range(nr):
         # Dijkstra over the reduced costs from the free row ``start`` to a free column.
-        shortest, via = np.full(nc, np.inf), np.full(nc, -1)
-        in_rows, in_cols = np.zeros(nr, np.bool_), np.zeros(nc, np.bool_)
-        left = np.arange(nc)[::-1].copy()  # the columns not yet reached
+        shortest[:], via[:], in_rows[:], in_cols[:] = np.inf, -1, False, False
+        for k in range(nc):
+            left[k] = nc - 1 - k  # the columns not yet reached
         n_left, reach, i, sink = nc, 0.0, start, -1
         while sink < 0:
             in_rows[i] = True
