@@ -71,7 +71,9 @@ def match_indices(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
     if ia.size == 0 or ib.size == 0:
         return ia[:0], ib[:0]
     d2 = pairwise_d2(means_a[ia], covs_a[ia], means_b[ib], covs_b[ib])
-    cost = np.where(d2 < gate, d2, _FAR)
+    # NaN, +inf and -inf (a covariance sum that is singular in floating point) never
+    # match: the assignment is defined for finite costs only.
+    cost = np.where(np.isfinite(d2) & (d2 < gate), d2, _FAR)
     rows, cols = assignment(cost, compiled)
     ok = cost[rows, cols] < _FAR
     return ia[rows[ok]], ib[cols[ok]]

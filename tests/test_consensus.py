@@ -26,6 +26,7 @@ from agents.consensus import (
 from agents.global_association import (
     assignment,
     duplicate_slots,
+    match_indices,
     match_maps,
     relabel,
     unambiguous_pairs,
@@ -252,6 +253,19 @@ def test_the_compiled_assignment_gives_scipys_pairs(rows: int, cols: int, kind: 
         cost = np.where(cost < 4.0, cost, 1e12)
     want, got = linear_sum_assignment(cost), assignment(cost, compiled=True)
     assert [x.tolist() for x in got] == [x.tolist() for x in want]
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_a_distance_that_is_not_finite_never_matches(compiled: bool,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    if compiled and not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    d2 = np.array([[-np.inf, 1.0], [np.nan, np.inf]])
+    monkeypatch.setattr("agents.global_association.pairwise_d2", lambda *a: d2)
+    means, covs = np.zeros((2, 2)), np.tile(np.eye(2), (2, 1, 1))
+    ia, ib = match_indices(means, covs, np.array([1, 2]), means, covs, np.array([3, 4]),
+                           9.21, compiled)
+    assert (ia.tolist(), ib.tolist()) == ([0], [1])
 
 
 @pytest.mark.parametrize("compiled", [False, True])
