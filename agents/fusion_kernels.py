@@ -292,7 +292,10 @@ def assign(cost: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     and columns of a one-to-one assignment of min(R, C) pairs of least total cost,
     in ascending rows (on equal costs, the same pairs). Here because importing
     ``scipy.optimize`` took a tenth of an agent process's start-up.
-    ->  two int arrays, shape (min(R, C),)"""
+    ->  two int arrays, shape (min(R, C),); ValueError if a cost is not finite (the
+    search would not end)"""
+    if not np.isfinite(cost).all():
+        raise ValueError("assignment costs must be finite")
     nr, nc = cost.shape
     if nr <= nc:
         return np.arange(nr), _assign_wide(cost)

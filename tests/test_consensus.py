@@ -255,6 +255,14 @@ def test_the_compiled_assignment_gives_scipys_pairs(rows: int, cols: int, kind: 
     assert [x.tolist() for x in got] == [x.tolist() for x in want]
 
 
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+@pytest.mark.parametrize("bad", [np.inf, np.nan, -np.inf])
+def test_the_compiled_assignment_refuses_costs_that_are_not_finite(bad: float) -> None:
+    # (a row of only +inf or NaN would never end; here the search would end, wrongly)
+    with pytest.raises(ValueError, match="finite"):
+        assignment(np.array([[bad, 0.0], [1.0, 2.0]]), compiled=True)
+
+
 @pytest.mark.parametrize("compiled", [False, True])
 def test_a_distance_that_is_not_finite_never_matches(compiled: bool,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
