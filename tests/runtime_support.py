@@ -54,7 +54,6 @@ def write_scenario(path: Path, robots: list[Robot], steps: int = 30, seed: int =
     return path
 
 
-
 class ScriptBus:
     """A bus of run ``run`` for a process shell under test, without a network: ``next``
     hands out ``events`` one per call (a number: nothing, for that many seconds), then
@@ -92,6 +91,7 @@ class ScriptBus:
             time.sleep(ev)
             return None
         return ev
+
 
 def new_run_id() -> str:
     """A run id no other test uses (it also names the run's processes)."""

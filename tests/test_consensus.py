@@ -246,7 +246,7 @@ def test_the_compiled_assignment_gives_scipys_pairs(rows: int, cols: int, kind: 
     rng = np.random.default_rng(seed)
     if kind == "real":
         cost = rng.random((rows, cols))
-    elif kind == "ties":  # equal costs everywhere: the same pairs as scipy's, too
+    elif kind == "ties":  # many equal costs: the same pairs as scipy's, too
         cost = rng.integers(0, 3, (rows, cols)).astype(float)
     else:  # as match_indices: pairs beyond the gate cost 1e12
         cost = rng.random((rows, cols)) * 9.0

@@ -22,12 +22,17 @@ print(len(jitted), sum(sum(d.stats.cache_misses.values()) for d in jitted),
 """
 
 
+def in_new_process(code: str) -> list[str]:
+    """What ``code`` prints, run in a new Python process from the project root, split."""
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=600, check=True)
+    return out.stdout.split()
+
+
 @pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
 def test_a_new_process_loads_every_kernel_from_the_cache() -> None:
     def counts() -> list[int]:
-        out = subprocess.run([sys.executable, "-c", COUNT], cwd=ROOT, capture_output=True,
-                             text=True, timeout=600, check=True)
-        return [int(x) for x in out.stdout.split()]
+        return [int(x) for x in in_new_process(COUNT)]
 
     counts()  # compiles whatever this machine has not cached yet
     jitted, misses, hits = counts()
@@ -41,6 +46,4 @@ def test_an_agent_process_starts_without_scipy_optimize() -> None:
     # compiled (agents.fusion_kernels.assign).
     code = ("import sys, cslam.cli, agents.process; from agents import kernels; "
             "kernels.warm_up(); print('scipy.optimize' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
-                         text=True, timeout=600, check=True)
-    assert out.stdout.split() == ["False"]
+    assert in_new_process(code) == ["False"]
