@@ -34,9 +34,11 @@ callbacks run in that order).
 End: when the world's token vanishes (after the final timestep's reports, or because
 it died), the agent waits for the reports of its last neighbours (at most the
 deadline: their last messages may still be on the way), publishes its traffic and
-leaves. A neighbour whose token vanishes is not waited for (``PeerLeft``); when it
-comes back (the robot's agent was started again), it is a fresh robot in a frame of
-its own (``PeerJoined``), waited for again, that merges back by the frame agreement.
+leaves once every recorder has (at most ``LINGER_S``): a recorder may still ask for a
+report that was lost on the way. A neighbour whose token vanishes is not waited for
+(``PeerLeft``); when it comes back (the robot's agent was started again), it is a fresh
+robot in a frame of its own (``PeerJoined``), waited for again, that merges back by the
+frame agreement.
 """
 
 from __future__ import annotations
@@ -83,13 +85,14 @@ from protocol.bus import (
     decode_incoming,
     signals_as_flag,
 )
-from protocol.keys import AGENT, CONFIG, STATS, WORLD, agent_key, robot_world_key
+from protocol.keys import AGENT, CONFIG, RECORDER, STATS, WORLD, agent_key, robot_world_key
 from protocol.session import SessionError
 
 log = logging.getLogger("cslam.agent")
 
 INVALID = "invalid"  # ledger kind of a payload whose header cannot be read
 MAX_STATS_REASONS = 1000  # reasons of refused reports kept for the traffic stats
+LINGER_S = 5.0  # how long an agent waits at the end for the recorders to leave, at most
 
 
 class Recent:
@@ -148,6 +151,7 @@ class AgentProcess:
         self._subs: dict[int, tuple[zenoh.Subscriber, zenoh.Subscriber]] = {}
         self._unqueried: dict[int, int] = {}  # subscribed, not yet visible: robot -> from t
         self._visible: set[int] = set()  # agents whose token this process sees
+        self._recorders: set[int] = set()  # recorders whose token this process sees
         self.rejections: list[str] = []  # neighbours' reports this shell refused
         self._log_rejected = RejectionLog(log)
         self._last_sense = -1
@@ -167,6 +171,7 @@ class AgentProcess:
         self.bus.answer(agent_key(run, self.robot, CONSENSUS), self._answer)
         self.bus.answer(agent_key(run, self.robot, REPORT), self._answer_reports)
         self.bus.watch(AGENT)
+        self.bus.watch(RECORDER)
         self.bus.announce(AGENT, self.robot)
         with signals_as_flag() as stopped:
             while not self._done() and not stopped():
@@ -180,6 +185,17 @@ class AgentProcess:
         self.bus.put(agent_key(run, self.robot, STATS), encode(stats))
         if interrupted:
             raise KeyboardInterrupt
+        self._linger()
+
+    def _linger(self) -> None:
+        """Answer queries (on Zenoh's threads) until every recorder has left, at most
+        ``LINGER_S``: a recorder asks again for a report it lost, and one lost as this
+        process left (its shared-memory buffers go with it) could not be asked for."""
+        until = time.monotonic() + LINGER_S
+        while self._recorders and (left := until - time.monotonic()) > 0:
+            ev = self.bus.next(min(left, STOP_POLL_S))
+            if isinstance(ev, Presence) and ev.role == RECORDER:
+                self._on_presence(ev)
 
     def _serve_one(self) -> None:
         """Wait for the next event (or deadline) and handle it."""
@@ -261,6 +277,9 @@ class AgentProcess:
             self._handle(Received(SENSE, WORLD_ID, payload))
 
     def _on_presence(self, ev: Presence) -> None:
+        if ev.role == RECORDER:
+            (self._recorders.add if ev.alive else self._recorders.discard)(ev.ident)
+            return
         if ev.role == WORLD:
             if not ev.alive and self._world_gone_at is None:
                 if self._final:

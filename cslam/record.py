@@ -90,6 +90,8 @@ class RecordProcess:
         self._due: dict[tuple[str, int], float] = {}  # (role, sender) -> stats awaited until
         self._world_seen = False
         self._world_gone_at: float | None = None
+        self._latest_truth = -1
+        self._final_rows: set[int] = set()  # agents there as the world left: final row awaited
         self._started: float | None = None
         self._steps = 0
         self._newest = -1
@@ -134,7 +136,14 @@ class RecordProcess:
         if self._world_gone_at is None:
             return False
         now = time.monotonic()
-        return all(key in self._stats_in or now > due for key, due in self._due.items())
+        return all(self._complete(*key) or now > due for key, due in self._due.items())
+
+    def _complete(self, role: str, sender: int) -> bool:
+        """Whether a process's stats came (and, for an agent there as the world left,
+        its report of the final timestep)."""
+        return (role, sender) in self._stats_in and (
+            sender not in self._final_rows or role != AGENT
+            or (sender, self._latest_truth) in self._taken)
 
     def _close(self) -> dict[str, Any] | None:
         if self.recorder is None and self._out is not None:
@@ -166,6 +175,8 @@ class RecordProcess:
                 self._world_gone_at = time.monotonic()
                 for key in [(WORLD, 0), *((AGENT, k) for k in self._agents)]:
                     self._due[key] = self._world_gone_at + STATS_GRACE_S
+                self._final_rows = set(self._agents) if self._latest_truth >= 0 else set()
+                self._ask_missing(self._latest_truth - 1, self._latest_truth)
         elif ev.alive:
             self._agents.add(ev.ident)
             if self.recorder is not None:
@@ -200,6 +211,17 @@ class RecordProcess:
         may have missed (once its token is seen, the agent is linked to this process:
         peers do not relay, so a query of all agents at once could miss some)."""
         self.bus.query(agent_key(self.run_id, robot, REPORT), _REPLAY[REPORT], self._since())
+
+    def _ask_missing(self, *timesteps: int) -> None:
+        """Ask each agent there whose report of one of ``timesteps`` has not come for
+        its reports from the first such timestep on: a report can be lost on the way
+        (Zenoh drops a shared-memory message whose buffer it judges dead, as under CPU
+        starvation, or whose sender has exited)."""
+        for k in sorted(self._agents):
+            missing = [t for t in timesteps if t >= 0 and (k, t) not in self._taken]
+            if missing:
+                self.bus.query(agent_key(self.run_id, k, REPORT), _REPLAY[REPORT],
+                               {FROM: str(missing[0])})
 
     def _make_recorder(self, out: Path) -> Recorder:
         self.out_dir = out
@@ -237,6 +259,10 @@ class RecordProcess:
             self._later(lambda r: r.on_stats(msg))
         elif isinstance(msg, GroundTruth):
             self._later(lambda r: r.on_truth(msg))
+            if msg.t > self._latest_truth:
+                self._latest_truth = msg.t
+                if not replay:  # in lock-step the world publishes t once the reports of
+                    self._ask_missing(msg.t - 2)  # t - 1 are in: t - 2 had time to come
         else:
             key = (msg.sender, msg.t)
             before = self._taken.get(key)  # how it came before: replayed or not

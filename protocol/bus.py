@@ -7,7 +7,9 @@ a time, in arrival order. The callbacks run directly on Zenoh's receiving thread
 (``indirect=False``), so that what one peer published, on any of its keys, is queued
 in the order it was sent (Python callback threads would reorder messages of different
 subscriptions). Every publication is reliable and blocks under congestion rather than
-drop (lock-step runs must lose nothing).
+drop (lock-step runs must lose nothing). Zenoh may still drop a message carried in shared
+memory (a buffer it judges dead, under CPU starvation, or whose sender has exited), so
+whoever waits for a message asks its sender again (``History``, ``query``).
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ accounting, the inbox's delivery rules and the sensor-data gate (no network)."""
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -11,13 +12,16 @@ import msgpack
 import numpy as np
 import pytest
 
+from agents import process
 from agents.agent import Phase
 from agents.gate import SenseGate
 from agents.inbox import Envelope, Inbox
 from agents.process import Recent
 from protocol import ConsensusDone, Header, ProtocolError, decode, encode, peek
 from protocol.accounting import ANY, COLUMNS, Ledger, traffic_table
+from protocol.bus import Presence
 from protocol.keys import (
+    RECORDER,
     agent_key,
     alive_key,
     check_run,
@@ -26,7 +30,14 @@ from protocol.keys import (
     world_key,
 )
 from protocol.session import SessionError, _get, build_config
-from tests.factories import consensus_msg, random_particles, report_msg, sensor_data
+from tests.factories import (
+    agent_config,
+    consensus_msg,
+    random_particles,
+    report_msg,
+    sensor_data,
+)
+from tests.runtime_support import ScriptBus
 
 # --- keys ------------------------------------------------------------------------------
 
@@ -260,3 +271,26 @@ def test_an_empty_ledger_is_a_valid_stats_message() -> None:
     stats = decode(encode(Ledger().stats("r", "world", 0)))
     assert np.asarray(stats.counts).shape == (0, len(COLUMNS))
     assert json.dumps(traffic_table(stats)) == "{}"
+
+
+LEFT, THERE = Presence(RECORDER, 0, False), Presence(RECORDER, 0, True)
+
+
+@pytest.mark.parametrize(("recorder", "events", "low", "high"), [
+    (False, [], 0.0, 0.1),  # no recorder: the agent leaves at once
+    (True, [0.3, LEFT], 0.3, 0.9),  # until the recorder has left
+    (True, [0.3, THERE], 1.0, 1.5),  # at most LINGER_S
+])
+def test_an_agent_at_the_end_waits_for_the_recorder_to_leave(
+        monkeypatch: pytest.MonkeyPatch, recorder: bool, events: list[Presence | float],
+        low: float, high: float) -> None:
+    """A recorder may still ask for a report lost on the way: the agent stays until it
+    has left, at most ``LINGER_S``."""
+    monkeypatch.setattr(process, "LINGER_S", 1.0)
+    shell = process.AgentProcess(ScriptBus("linger", events), agent_config(),  # type: ignore[arg-type]
+                                 deadline_s=1.0)
+    if recorder:
+        shell._on_presence(THERE)
+    started = time.monotonic()
+    shell._linger()
+    assert low <= time.monotonic() - started < high

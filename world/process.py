@@ -39,6 +39,7 @@ import zenoh
 from protocol import WORLD_ID, Report, encode
 from protocol.accounting import ANY, Ledger
 from protocol.bus import (
+    FROM,
     STOP_POLL_S,
     Bus,
     History,
@@ -128,6 +129,10 @@ class WorldProcess:
         self._info = encode(world.info())
         self.truths = History()  # for a recorder that missed them
         self.step_deadline_s = stepping.deadline_s * (world.scenario.consensus.iterations + 2)
+        # A report can be lost on the way (Zenoh drops a shared-memory message whose
+        # buffer it judges dead, as under CPU starvation): a robot still pending this
+        # long is asked again for its reports (``History``), as agents ask each other.
+        self.retry_s = min(1.0, stepping.deadline_s / 4)
         self._last_report = 0.0
         self._cut: frozenset[Cut] = frozenset()  # drops in force at the latest timestep
         self._clock: tuple[int, float] | None = None  # latest timestep published, its time
@@ -249,15 +254,22 @@ class WorldProcess:
     def _await_reports(self, t: int) -> None:
         """Wait for the reports of timestep t, at most the step deadline: from the
         publication in lock-step; in real time (at the end), from the latest report."""
-        start = time.monotonic()
+        start = asked = time.monotonic()
         while pending := self._pending(t):
+            now = time.monotonic()
             since = max(start, self._last_report) if self.stepping.realtime else start
-            left = since + self.step_deadline_s - time.monotonic()
+            left = since + self.step_deadline_s - now
             if left <= 0:
                 log.warning("timestep %d: no report from robots %s within %.1f s; going on",
                             t, _names(pending), self.step_deadline_s)
                 return
-            self._pump(left)
+            if now >= asked + self.retry_s:
+                asked = now
+                for k in pending:
+                    log.info("timestep %d: no report from robot %d for %.1f s; asking again",
+                             t, k, self.retry_s)
+                    self.bus.query(agent_key(self.run_id, k, REPORT), REPORT, {FROM: str(t)})
+            self._pump(min(left, asked + self.retry_s - now))
 
     def _pending(self, t: int) -> list[int]:
         """The live agents still to report t: in lock-step those that were in step
