@@ -34,11 +34,11 @@ callbacks run in that order).
 End: when the world's token vanishes (after the final timestep's reports, or because
 it died), the agent waits for the reports of its last neighbours (at most the
 deadline: their last messages may still be on the way), publishes its traffic and
-leaves once every recorder has (at most ``LINGER_S``): a recorder may still ask for a
-report that was lost on the way. A neighbour whose token vanishes is not waited for
-(``PeerLeft``); when it comes back (the robot's agent was started again), it is a fresh
-robot in a frame of its own (``PeerJoined``), waited for again, that merges back by the
-frame agreement.
+leaves, after a run that ended (not a world that died), once every recorder has (at
+most ``LINGER_S``): a recorder may still ask for a report that was lost on the way.
+A neighbour whose token vanishes is not waited for (``PeerLeft``); when it comes back
+(the robot's agent was started again), it is a fresh robot in a frame of its own
+(``PeerJoined``), waited for again, that merges back by the frame agreement.
 """
 
 from __future__ import annotations
@@ -185,7 +185,8 @@ class AgentProcess:
         self.bus.put(agent_key(run, self.robot, STATS), encode(stats))
         if interrupted:
             raise KeyboardInterrupt
-        self._linger()
+        if self._final:  # a world that died mid-run: no final report is awaited
+            self._linger()
 
     def _linger(self) -> None:
         """Answer queries (on Zenoh's threads) until every recorder has left, at most

@@ -91,6 +91,7 @@ class RecordProcess:
         self._world_seen = False
         self._world_gone_at: float | None = None
         self._latest_truth = -1
+        self._ended = False  # the latest truth is the run's final timestep
         self._final_rows: set[int] = set()  # agents there as the world left: final row awaited
         self._started: float | None = None
         self._steps = 0
@@ -175,7 +176,8 @@ class RecordProcess:
                 self._world_gone_at = time.monotonic()
                 for key in [(WORLD, 0), *((AGENT, k) for k in self._agents)]:
                     self._due[key] = self._world_gone_at + STATS_GRACE_S
-                self._final_rows = set(self._agents) if self._latest_truth >= 0 else set()
+                # a world that died mid-run leaves no final reports to wait for
+                self._final_rows = set(self._agents) if self._ended else set()
                 self._ask_missing(self._latest_truth - 1, self._latest_truth)
         elif ev.alive:
             self._agents.add(ev.ident)
@@ -260,7 +262,7 @@ class RecordProcess:
         elif isinstance(msg, GroundTruth):
             self._later(lambda r: r.on_truth(msg))
             if msg.t > self._latest_truth:
-                self._latest_truth = msg.t
+                self._latest_truth, self._ended = msg.t, msg.final
                 if not replay:  # in lock-step the world publishes t once the reports of
                     self._ask_missing(msg.t - 2)  # t - 1 are in: t - 2 had time to come
         else:

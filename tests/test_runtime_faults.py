@@ -153,7 +153,8 @@ def test_when_the_world_dies_the_agents_stop_after_the_deadline_with_one_line(
         lines = err.strip().splitlines()
         assert len(lines) == 1, err
         assert f"robot {k}: the world of run {run} is gone before the end" in lines[0]
-    assert time.monotonic() - killed < deadline_s + 5
+    # not held up by the recorder, which waits 3 s for the world's traffic
+    assert time.monotonic() - killed < deadline_s + 1.5
     code, err = procs.finish(started["record"], timeout_s=30)
     assert code == 0, err
     summary = json.loads((out / "summary.json").read_text())

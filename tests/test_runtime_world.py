@@ -9,6 +9,8 @@ import json
 import time
 from pathlib import Path
 
+import zenoh
+
 from agents.agent import REPORT, Agent, Received
 from cslam.launcher import free_port
 from protocol import AgentConfig, decode, encode
@@ -96,7 +98,12 @@ def play_the_agents(bus: Bus, run: str, lose: set[int] | None = None) -> None:
     kept = History()
     if lose is not None:
         key = agent_key(run, 2, REPORT)
-        bus.answer(key, lambda query: kept.answer(query, key))
+
+        def answer_late(query: zenoh.Query) -> None:
+            time.sleep(0.5)  # after the stats: the final report must be waited for
+            kept.answer(query, key)
+
+        bus.answer(key, answer_late)
     bus.watch(WORLD)
     ev = bus.next(30.0)
     assert isinstance(ev, Presence) and ev.alive
