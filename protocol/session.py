@@ -21,6 +21,9 @@ threads, a process that loses two links at once reads none of the others meanwhi
 and a peer that links up again in that time may stay half-linked (no declarations,
 no data) for good. So ``open_session`` gives each process ``RX_THREADS`` of them,
 unless ``ZENOH_RUNTIME`` is set already.
+
+Zenoh logs nothing unless ``RUST_LOG`` is set (e.g. ``RUST_LOG=warn``); then it logs as
+that says, to standard output (Zenoh's choice).
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ _RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
 RX_THREADS = 16
 ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
 ZENOH_RUNTIME = f"(rx: (worker_threads: {RX_THREADS}))"
+RUST_LOG_ENV = "RUST_LOG"  # Zenoh's log filter (tracing's), e.g. "warn"
 
 
 class SessionError(Exception):
@@ -139,6 +143,8 @@ def connect_in_background(config: zenoh.Config, period_s: float = 0.1) -> None:
 def open_session(config: zenoh.Config) -> zenoh.Session:
     """Open a session; raise ``SessionError`` if an endpoint cannot be reached or used."""
     os.environ.setdefault(ZENOH_RUNTIME_ENV, ZENOH_RUNTIME)
+    if os.environ.get(RUST_LOG_ENV):
+        zenoh.try_init_log_from_env()
     try:
         return zenoh.open(config)
     except zenoh.ZError as err:

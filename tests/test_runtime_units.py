@@ -4,6 +4,9 @@ accounting, the inbox's delivery rules and the sensor-data gate (no network)."""
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -29,7 +32,7 @@ from protocol.keys import (
     robot_world_key,
     world_key,
 )
-from protocol.session import SessionError, _get, build_config
+from protocol.session import RUST_LOG_ENV, SessionError, _get, build_config
 from tests.factories import (
     agent_config,
     consensus_msg,
@@ -68,6 +71,18 @@ def test_run_ids_must_be_one_key_chunk(run: str) -> None:
 
 
 # --- zenoh configuration ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("rust_log", [None, "info"])
+def test_zenoh_logs_only_when_rust_log_says_so(rust_log: str | None) -> None:
+    opens = ("from protocol.session import build_config, open_session\n"
+             "open_session(build_config([], ['tcp/127.0.0.1:0'])).close()")
+    env = {k: v for k, v in os.environ.items() if k != RUST_LOG_ENV}
+    if rust_log is not None:
+        env[RUST_LOG_ENV] = rust_log
+    done = subprocess.run([sys.executable, "-c", opens], env=env, capture_output=True,
+                          text=True, timeout=60, check=True)
+    assert ("Using ZID" in done.stdout) == (rust_log is not None), done.stdout  # Zenoh's choice
 
 
 def test_config_is_a_peer_without_multicast_that_gives_up_on_a_dead_endpoint() -> None:
