@@ -83,6 +83,7 @@ from protocol.bus import (
     Presence,
     RejectionLog,
     decode_incoming,
+    retry_after,
     signals_as_flag,
 )
 from protocol.keys import AGENT, CONFIG, RECORDER, STATS, WORLD, agent_key, robot_world_key
@@ -159,7 +160,7 @@ class AgentProcess:
         self._world_gone_at: float | None = None
         # A safety net: when the consensus makes no progress for a while, ask the
         # neighbours again for their messages of this timestep (copies are dropped).
-        self.retry_s = min(1.0, deadline_s / 4)
+        self.retry_s = retry_after(deadline_s)
         self._progress: tuple[int, int, float] = (-1, 0, 0.0)  # timestep, iteration, when
 
     def run(self) -> None:

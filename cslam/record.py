@@ -143,7 +143,7 @@ class RecordProcess:
         """Whether a process's stats came (and, for an agent there as the world left,
         its report of the final timestep)."""
         return (role, sender) in self._stats_in and (
-            sender not in self._final_rows or role != AGENT
+            role != AGENT or sender not in self._final_rows
             or (sender, self._latest_truth) in self._taken)
 
     def _close(self) -> dict[str, Any] | None:
@@ -208,22 +208,22 @@ class RecordProcess:
         assert self.recorder is not None
         return {FROM: str(self.recorder.resume_from())}
 
-    def _ask_reports(self, robot: int) -> None:
+    def _ask_reports(self, robot: int, since: int | None = None) -> None:
         """Ask robot ``robot``'s agent for the reports it published that this recorder
-        may have missed (once its token is seen, the agent is linked to this process:
-        peers do not relay, so a query of all agents at once could miss some)."""
-        self.bus.query(agent_key(self.run_id, robot, REPORT), _REPLAY[REPORT], self._since())
+        may have missed (from ``since``, or the first timestep whose rows may be
+        missing), once its token is seen: the agent is then linked to this process, and
+        peers do not relay, so a query of all agents at once could miss some."""
+        params = self._since() if since is None else {FROM: str(since)}
+        self.bus.query(agent_key(self.run_id, robot, REPORT), _REPLAY[REPORT], params)
 
     def _ask_missing(self, *timesteps: int) -> None:
         """Ask each agent there whose report of one of ``timesteps`` has not come for
         its reports from the first such timestep on: a report can be lost on the way
-        (Zenoh drops a shared-memory message whose buffer it judges dead, as under CPU
-        starvation, or whose sender has exited)."""
+        (``protocol.bus``)."""
         for k in sorted(self._agents):
             missing = [t for t in timesteps if t >= 0 and (k, t) not in self._taken]
             if missing:
-                self.bus.query(agent_key(self.run_id, k, REPORT), _REPLAY[REPORT],
-                               {FROM: str(missing[0])})
+                self._ask_reports(k, missing[0])
 
     def _make_recorder(self, out: Path) -> Recorder:
         self.out_dir = out

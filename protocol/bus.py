@@ -81,6 +81,12 @@ STOP_POLL_S = 0.2  # a loop under ``signals_as_flag`` waits this long at most pe
 FROM = "from"  # the query parameter of ``History``: the first timestep wanted
 
 
+def retry_after(deadline_s: float) -> float:
+    """How long a process waits for a message before it asks the sender again: a
+    quarter of the deadline, at most 1 s."""
+    return min(1.0, deadline_s / 4)
+
+
 class History:
     """The payloads a process published per timestep on one key, kept (the newest
     ``keep``) to answer queries ``key?from=<t>`` of a process that missed them (a

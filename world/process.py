@@ -48,6 +48,7 @@ from protocol.bus import (
     RejectionLog,
     Request,
     decode_incoming,
+    retry_after,
     signals_as_flag,
 )
 from protocol.errors import ProtocolError
@@ -129,10 +130,9 @@ class WorldProcess:
         self._info = encode(world.info())
         self.truths = History()  # for a recorder that missed them
         self.step_deadline_s = stepping.deadline_s * (world.scenario.consensus.iterations + 2)
-        # A report can be lost on the way (Zenoh drops a shared-memory message whose
-        # buffer it judges dead, as under CPU starvation): a robot still pending this
+        # A report can be lost on the way (``protocol.bus``): a robot still pending this
         # long is asked again for its reports (``History``), as agents ask each other.
-        self.retry_s = min(1.0, stepping.deadline_s / 4)
+        self.retry_s = retry_after(stepping.deadline_s)
         self._last_report = 0.0
         self._cut: frozenset[Cut] = frozenset()  # drops in force at the latest timestep
         self._clock: tuple[int, float] | None = None  # latest timestep published, its time
