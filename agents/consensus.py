@@ -306,6 +306,12 @@ def posterior_consensus_poses(ps: ParticleSet, views: list[NeighbourView],
 
     ->  shape (N, 3)
     """
+    if all(v.pose_of_me is None or v.pose_of_me_cov is None for v in views):
+        # Nothing pulls (no neighbour detected us, the usual case): x + Y^-1 0, exactly
+        # as below (+ 0.0 as the zero pull adds it, turning -0.0 into 0.0).
+        out = ps.poses + 0.0
+        out[:, 2] = wrap_angle(out[:, 2])
+        return out
     own_Y = np.linalg.inv(pose_covariance(ps.poses, ps.weights()))
     Y = self_weight * own_Y
     pull = np.zeros_like(ps.poses)

@@ -396,6 +396,22 @@ def update_map(ps: ParticleSet, assoc: Association, obs: np.ndarray, obs_ids: np
                p: FilterParams, robot: int, t: int, weigh: bool) -> ObserveStats:
     """Apply an association at the particles' poses: EKF updates, new landmarks,
     existence counts and, if ``weigh``, the FastSLAM 1.0 weights (14)."""
+    if p.kernels and not p.known:
+        associated, deleted = _compiled_unknown_update(ps, assoc, obs, p, weigh)
+    else:
+        associated, deleted = _update_map(ps, assoc, obs, p, weigh)
+    new_n, new_z = np.nonzero(assoc.new)
+    if new_n.size:
+        means, covs = init_landmarks(ps.poses[new_n], obs[new_z], p.R)
+        labels = obs_ids[new_z].astype(np.int64) if p.known else mint_labels(robot, t, new_z)
+        ps.insert(new_n, means, covs, labels, 1 if p.known else p.sighting_weight)
+    return ObserveStats(associated, int(new_n.size), deleted)
+
+
+def _update_map(ps: ParticleSet, assoc: Association, obs: np.ndarray, p: FilterParams,
+                weigh: bool) -> tuple[int, int]:
+    """``update_map`` but new landmarks, with numpy (the reference of the kernel);
+    returns the number of updates and of deleted landmarks."""
     n_idx, z_idx = np.nonzero(assoc.slot >= 0)
     cols = assoc.slot[n_idx, z_idx]
     loglik = np.zeros(0)
@@ -414,13 +430,26 @@ def update_map(ps: ParticleSet, assoc: Association, obs: np.ndarray, obs_ids: np
     deleted = 0
     if not p.known and assoc.cols.size:
         deleted = _update_existence(ps, assoc, n_idx, cols, p)
+    return int(n_idx.size), deleted
 
-    new_n, new_z = np.nonzero(assoc.new)
-    if new_n.size:
-        means, covs = init_landmarks(ps.poses[new_n], obs[new_z], p.R)
-        labels = obs_ids[new_z].astype(np.int64) if p.known else mint_labels(robot, t, new_z)
-        ps.insert(new_n, means, covs, labels, 1 if p.known else p.sighting_weight)
-    return ObserveStats(int(n_idx.size), int(new_n.size), deleted)
+
+def _compiled_unknown_update(ps: ParticleSet, assoc: Association, obs: np.ndarray,
+                             p: FilterParams, weigh: bool) -> tuple[int, int]:
+    """``_update_map`` after unknown association through the compiled kernel: the same
+    arithmetic in one pass over the particles' slots."""
+    R = p.R
+    dead, associated = kernels.slam().update_unknown(
+        ps.poses, ps.means, ps.covs, ps.labels, ps.counts, ps.log_w, assoc.slot, assoc.cols,
+        assoc.near, obs, R[0, 0], R[0, 1], R[1, 0], R[1, 1], weigh, p.log_p0,
+        p.sighting_weight, COUNT_MAX, (0.9 * p.sensor_range) ** 2, 0.45 * p.sensor_fov)
+    if weigh:
+        ps.normalise()
+    if not dead.any():
+        return associated, 0
+    mask = np.zeros(ps.labels.shape, dtype=bool)
+    mask[:, assoc.cols] = dead
+    ps.delete(mask)
+    return associated, int(dead.sum())
 
 
 def _unexplained(p: FilterParams, z_count: int, n_idx: np.ndarray, n: int) -> np.ndarray:

@@ -229,3 +229,90 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
                 slot[i, j] = cols[k]
                 taken[k] = True
     return slot, gated, min_d2, near
+
+@njit(cache=True)
+def update_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
+                   labels: np.ndarray, counts: np.ndarray, log_w: np.ndarray,
+                   slot: np.ndarray, cols: np.ndarray, near: np.ndarray, obs: np.ndarray,
+                   r00: float, r01: float, r10: float, r11: float, weigh: bool,
+                   log_p0: float, sighting_weight: int, count_max: int,
+                   view_range2: float, half_fov: float) -> tuple[np.ndarray, int]:
+    """In place, the map update of ``fastslam.update_map`` after unknown association,
+    the same arithmetic in the same order: per particle and observation with a slot,
+    the EKF update (Joseph form) of that slot; if ``weigh``, the log-likelihoods (24)
+    and ``log_p0`` per observation without a slot added to the weight (not
+    normalised); then the existence counts of the candidate slots ``cols``. Returns
+    which candidates' counts fell below zero (to be deleted) and the number of
+    updates.
+
+    poses : (N, 3);  means : (N, C, 2);  covs : (N, C, 2, 2);  labels, counts : (N, C)
+    log_w : (N,);  slot : (N, Z);  cols : (W,);  near : (N, W);  obs : (Z, 2)
+    ->  bool (N, W), int
+    """
+    n, z_count, w_count = poses.shape[0], obs.shape[0], cols.shape[0]
+    log2pi2 = (2.0 * np.pi) ** 2
+    dead = np.zeros((n, w_count), dtype=np.bool_)
+    seen = np.zeros(means.shape[1], dtype=np.bool_)
+    updates = 0
+    for i in range(n):
+        px, py, pth = poses[i, 0], poses[i, 1], poses[i, 2]
+        gain, missing = 0.0, z_count
+        for j in range(z_count):
+            s = slot[i, j]
+            if s < 0:
+                continue
+            missing -= 1
+            updates += 1
+            seen[s] = True
+            dx, dy = means[i, s, 0] - px, means[i, s, 1] - py
+            q = max(dx * dx + dy * dy, 1e-9)
+            r = math.sqrt(q)
+            a, b, c, d = dx / r, dy / r, -dy / q, dx / q  # H
+            c00, c01, c10, c11 = covs[i, s, 0, 0], covs[i, s, 0, 1], covs[i, s, 1, 0], \
+                covs[i, s, 1, 1]
+            u0, u1 = a * c00 + b * c01, a * c01 + b * c11  # H Sigma, as observation_model
+            w0, w1 = c * c00 + d * c01, c * c01 + d * c11
+            s00 = u0 * a + u1 * b + r00
+            s01 = u0 * c + u1 * d + r01
+            s11 = w0 * c + w1 * d + r11
+            det = s00 * s11 - s01 * s01
+            i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+            p0, p1 = c00 * a + c01 * b, c00 * c + c01 * d  # Sigma H^T
+            p2, p3 = c10 * a + c11 * b, c10 * c + c11 * d
+            g0, g1 = p0 * i00 + p1 * i01, p0 * i01 + p1 * i11  # K = Sigma H^T S^-1
+            g2, g3 = p2 * i00 + p3 * i01, p2 * i01 + p3 * i11
+            nu_r = obs[j, 0] - r
+            nu_b = _wrap_mod(obs[j, 1] - _wrap_mod(math.atan2(dy, dx) - pth))
+            means[i, s, 0] = means[i, s, 0] + g0 * nu_r + g1 * nu_b
+            means[i, s, 1] = means[i, s, 1] + g2 * nu_r + g3 * nu_b
+            a0, a1 = 1.0 - (g0 * a + g1 * c), -(g0 * b + g1 * d)  # I - K H
+            a2, a3 = -(g2 * a + g3 * c), 1.0 - (g2 * b + g3 * d)
+            t0, t1 = a0 * c00 + a1 * c10, a0 * c01 + a1 * c11  # (I - K H) Sigma
+            t2, t3 = a2 * c00 + a3 * c10, a2 * c01 + a3 * c11
+            k0, k1 = g0 * r00 + g1 * r10, g0 * r01 + g1 * r11  # K R
+            k2, k3 = g2 * r00 + g3 * r10, g2 * r01 + g3 * r11
+            off = 0.5 * ((t0 * a2 + t1 * a3) + (t2 * a0 + t3 * a1)
+                         + (k0 * g2 + k1 * g3) + (k2 * g0 + k3 * g1))
+            covs[i, s, 0, 0] = (t0 * a0 + t1 * a1) + (k0 * g0 + k1 * g1)
+            covs[i, s, 0, 1] = covs[i, s, 1, 0] = off
+            covs[i, s, 1, 1] = (t2 * a2 + t3 * a3) + (k2 * g2 + k3 * g3)
+            d2 = i00 * nu_r * nu_r + 2.0 * i01 * nu_r * nu_b + i11 * nu_b * nu_b
+            gain += -0.5 * d2 - 0.5 * math.log(log2pi2 * det)
+        if weigh:
+            log_w[i] = log_w[i] + gain + log_p0 * missing
+        for k in range(w_count):
+            s = cols[k]
+            count = np.int32(counts[i, s])
+            if seen[s]:
+                count += sighting_weight
+            elif labels[i, s] >= 0 and not near[i, k]:  # missed if in view
+                dx, dy = means[i, s, 0] - px, means[i, s, 1] - py
+                if (dx * dx + dy * dy < view_range2
+                        and abs(_wrap_mod(math.atan2(dy, dx) - pth)) < half_fov):
+                    count -= 1
+            counts[i, s] = min(count, count_max)
+            dead[i, k] = count < 0
+        for j in range(z_count):
+            if slot[i, j] >= 0:
+                seen[slot[i, j]] = False
+    return dead, updates

@@ -34,6 +34,7 @@ from agents.global_association import (
     unshared,
 )
 from agents.particles import ParticleSet, width_of
+from agents.se2 import wrap_angle
 from tests.factories import random_particles
 
 
@@ -234,6 +235,26 @@ def test_posterior_pose_consensus_weighs_the_neighbours_estimate_by_its_uncertai
     # No detection: no move.
     v.pose_of_me = None
     np.testing.assert_allclose(posterior_consensus_poses(a, [v], self_w), a.poses)
+
+
+def test_without_detections_the_pose_consensus_leaves_every_pose_as_it_was() -> None:
+    """No neighbour detected us: each pose exactly as it was (the heading wrapped), in
+    a new array; one neighbour that did detect us moves us."""
+    a = random_particles(4, 2, seed=3)
+    a.poses[0, 2] = np.pi + 0.5  # comes out wrapped
+    b, c = random_particles(4, 2, seed=4), random_particles(4, 2, seed=5)
+    self_w, ws = metropolis_weights(2, np.array([1, 2]))
+    views = [view_of(a, b, ws[0]), view_of(a, c, ws[1])]
+    out = posterior_consensus_poses(a, views, self_w)
+    want = a.poses.copy()
+    want[:, 2] = wrap_angle(want[:, 2])
+    np.testing.assert_array_equal(out, want)
+    out[:] = 0.0
+    assert np.abs(a.poses).sum() > 0  # not a view of our poses
+    views[1].pose_of_me = a.poses + np.array([1.0, 0.0, 0.0])
+    views[1].pose_of_me_cov = pose_covariance(a.poses, a.weights())
+    moved = posterior_consensus_poses(a, views, self_w) - a.poses
+    assert (moved[:, 0] > 0.1).all()
 
 
 @pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")

@@ -404,3 +404,43 @@ def test_compiled_unknown_gating_gives_the_numpy_reference_association(
     assert associated > 100
     if gate_new is not None:
         assert near > associated  # candidates near an observation but not updated by it
+
+
+@pytest.mark.parametrize(("detect_prob", "weigh"), [(0.3, True), (0.3, False), (0.6, True)])
+def test_the_compiled_unknown_map_update_gives_the_numpy_reference_result(
+        detect_prob: float, weigh: bool) -> None:
+    """The compiled map update after unknown association (EKF updates, weights,
+    existence counts and deletions) against the numpy one, at every timestep of a run
+    (advanced with numpy): the same labels, counts and statistics, the same numbers up
+    to the last bits of a bearing (math's atan2 and log against numpy's)."""
+    from agents import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    sc = parse_scenario(scenario_text(robots=1, steps=80, method="single",
+                                      association="unknown",
+                                      extra=f"[sensor]\ndetect_prob = {detect_prob}"), "u.toml")
+    world = World(sc, "t")
+    compiled = FilterParams.from_config(replace(world.agent_config(1), particles=30))
+    assert compiled.kernels and not compiled.known
+    numpy_only = replace(compiled, kernels=False)
+    ps, rng = ParticleSet.empty(30), np.random.default_rng(5)
+    associated = deleted = 0
+    while (ws := world.step()) is not None:
+        m = ws.sensor[1]
+        ps.poses = predict(ps.poses, m.dts, m.controls, numpy_only, rng)
+        assoc = associate_unknown(ps, m.obs, numpy_only)
+        a, b = ps.copy(), ps.copy()
+        got = update_map(a, assoc, m.obs, m.obs_ids, compiled, 1, m.t, weigh=weigh)
+        want = update_map(b, assoc, m.obs, m.obs_ids, numpy_only, 1, m.t, weigh=weigh)
+        assert got == want
+        np.testing.assert_array_equal(a.labels, b.labels)
+        np.testing.assert_array_equal(a.counts, b.counts)
+        np.testing.assert_allclose(a.log_w, b.log_w, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.means, b.means, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(a.covs, b.covs, rtol=0, atol=1e-12)
+        associated += want.associated
+        deleted += want.deleted
+        ps = b
+        resample_if_needed(ps, numpy_only, rng)
+    assert associated > 1000 and deleted > 0
