@@ -318,20 +318,22 @@ def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams,
     width = ps.width
     # Candidates: slots that are within sensor range (plus a margin) of some particle.
     margin = max(5.0 * np.sqrt(p.R[0, 0]), 0.1 * p.sensor_range)
-    d = ps.means[:, :width] - ps.poses[:, None, :2]
-    near_range = (ps.labels[:, :width] >= 0) & (
-        (d * d).sum(-1) < (p.sensor_range + margin) ** 2)
-    cols = np.nonzero(near_range.any(axis=0))[0]
-    slot = np.full((n, z_count), -1)
-    if cols.size == 0 or z_count == 0:
-        return Association(slot, np.ones((n, z_count), bool), cols,
-                           np.zeros((n, cols.size), bool))
-    valid = near_range[:, cols]  # (N, W)
+    reach2 = (p.sensor_range + margin) ** 2
     if p.kernels and pose_cov is None:
-        slot, gated, min_d2, near = kernels.slam().gate_unknown(
+        f = kernels.slam()
+        cols, valid = f.candidates(ps.poses, ps.means, ps.labels, width, reach2)
+        if cols.size == 0 or z_count == 0:
+            return _nothing_to_associate(n, z_count, cols)
+        slot, gated, min_d2, near = f.gate_unknown(
             ps.poses, ps.means, ps.covs, cols, valid, obs, p.R[0, 0], p.R[0, 1], p.R[1, 1],
             p.gate_known, p.gate_new)
         return Association(slot, ~gated & (min_d2 > p.gate_new), cols, near)
+    d = ps.means[:, :width] - ps.poses[:, None, :2]
+    near_range = (ps.labels[:, :width] >= 0) & ((d * d).sum(-1) < reach2)
+    cols = np.nonzero(near_range.any(axis=0))[0]
+    if cols.size == 0 or z_count == 0:
+        return _nothing_to_associate(n, z_count, cols)
+    valid = near_range[:, cols]  # (N, W)
     zhat, H, S = observation_model(ps.poses[:, None, :], ps.means[:, cols], ps.covs[:, cols],
                                    p.R)
     s00, s01, s11 = S[..., 0, 0], S[..., 0, 1], S[..., 1, 1]
@@ -355,6 +357,12 @@ def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams,
     new = ~gated & (d2.min(axis=2) > p.gate_new)
     near = (d2 < p.gate_new).any(axis=1)  # (N, W)
     return Association(slot, new, cols, near)
+
+
+def _nothing_to_associate(n: int, z_count: int, cols: np.ndarray) -> Association:
+    """No candidate or no observation: every observation makes a new landmark."""
+    return Association(np.full((n, z_count), -1), np.ones((n, z_count), bool), cols,
+                       np.zeros((n, cols.size), bool))
 
 
 def associate_known(ps: ParticleSet, obs_ids: np.ndarray) -> Association:

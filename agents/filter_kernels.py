@@ -147,6 +147,33 @@ def update_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
     return missing, 1.0 / sq
 
 @njit(cache=True)
+def candidates(poses: np.ndarray, means: np.ndarray, labels: np.ndarray, width: int,
+               reach2: float) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate slots of ``fastslam.associate_unknown``: the columns (below
+    ``width``) where some particle holds a landmark within sqrt(``reach2``) of its pose,
+    and per particle which of them it holds so.
+
+    poses : (N, 3);  means : (N, C, 2);  labels : (N, C)  ->  cols (W,), valid (N, W)
+    """
+    n = poses.shape[0]
+    near = np.zeros((n, width), dtype=np.bool_)
+    hit = np.zeros(width, dtype=np.bool_)
+    for i in range(n):
+        px, py = poses[i, 0], poses[i, 1]
+        for c in range(width):
+            if labels[i, c] >= 0:
+                dx, dy = means[i, c, 0] - px, means[i, c, 1] - py
+                if dx * dx + dy * dy < reach2:
+                    near[i, c] = True
+                    hit[c] = True
+    cols = np.nonzero(hit)[0]
+    valid = np.empty((n, cols.shape[0]), dtype=np.bool_)
+    for i in range(n):
+        for k in range(cols.shape[0]):
+            valid[i, k] = near[i, cols[k]]
+    return cols, valid
+
+@njit(cache=True)
 def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
                  cols: np.ndarray, valid: np.ndarray, obs: np.ndarray,
                  r00: float, r01: float, r11: float, gate_known: float,

@@ -23,8 +23,8 @@ AVAILABLE = COMPILED_CHECK  # numba is installed
 
 @cache
 def slam() -> ModuleType:
-    """``agents.filter_kernels``: ``predict``, ``update_known``, ``gate_unknown``,
-    ``update_unknown``."""
+    """``agents.filter_kernels``: ``predict``, ``update_known``, ``candidates``,
+    ``gate_unknown``, ``update_unknown``."""
     return importlib.import_module("agents.filter_kernels")
 
 
@@ -62,12 +62,11 @@ def warm_up() -> None:
               np.zeros((n, 1, 2), np.float32), 0.1, 0.1, 1.0, True)
     f.update_known(poses, means, covs, labels, log_w, c, obs, np.zeros(1, np.int64),
                    1.0, 0.0, 1.0)
-    valid = np.ones((c, n), dtype=bool).T  # fancy-indexed columns come out F-ordered
-    slot, _, _, near = f.gate_unknown(poses, means, covs, np.arange(c, dtype=np.int64),
-                                      valid, obs, 1.0, 0.0, 1.0, 9.0, 13.0)
+    cols, valid = f.candidates(poses, means, labels, c, 100.0)
+    slot, _, _, near = f.gate_unknown(poses, means, covs, cols, valid, obs, 1.0, 0.0, 1.0,
+                                      9.0, 13.0)
     f.update_unknown(poses, means, covs, labels, np.ones((n, c), np.int16), log_w, slot,
-                     np.arange(c, dtype=np.int64), near, obs, 1.0, 0.0, 0.0, 1.0, True,
-                     -5.0, 2, 1000, 100.0, 1.0)
+                     cols, near, obs, 1.0, 0.0, 0.0, 1.0, True, -5.0, 2, 1000, 100.0, 1.0)
     align = k.align_labels(labels, labels.copy())
     own = k.information(means, covs, labels, c)
     k.fuse_add(own.copy(), own, labels, readonly(means), readonly(covs),
