@@ -109,13 +109,28 @@ def match_landmarks(est: np.ndarray, truth: np.ndarray,
     cols = np.flatnonzero(ok.any(axis=0))
     ok = ok[rows][:, cols]
     d = d[rows][:, cols]
-    # A gated pair costs more than all feasible pairs together, so the assignment first
-    # maximises the number of pairs within the gate: a gated-out estimate can neither be
-    # matched nor push another estimate off its landmark.
-    big = (min(ok.shape) + 1) * max(float(d[ok].max()), 1.0)
-    r, c = linear_sum_assignment(np.where(ok, d, big))
-    keep = ok[r, c]
-    return rows[r[keep]], near[cols[c[keep]]]
+    # An estimate and a landmark that are each other's only partner within the gate are
+    # paired in every best matching (landmarks are usually farther apart than the gate,
+    # so most are); the assignment solves the rest.
+    only = ok.argmax(axis=1)
+    alone = (ok.sum(axis=1) == 1) & (ok.sum(axis=0)[only] == 1)
+    rest_r = np.flatnonzero(~alone)
+    rest_c = np.ones(cols.size, dtype=bool)
+    rest_c[only[alone]] = False
+    rest_c = np.flatnonzero(rest_c)
+    r, c = np.flatnonzero(alone), only[alone]
+    if rest_r.size:
+        ok, d = ok[rest_r][:, rest_c], d[rest_r][:, rest_c]
+        # A gated pair costs more than all feasible pairs together, so the assignment
+        # first maximises the number of pairs within the gate: a gated-out estimate can
+        # neither be matched nor push another estimate off its landmark.
+        big = (min(ok.shape) + 1) * max(float(d[ok].max()), 1.0)
+        rr, cc = linear_sum_assignment(np.where(ok, d, big))
+        keep = ok[rr, cc]
+        r = np.concatenate([r, rest_r[rr[keep]]])
+        c = np.concatenate([c, rest_c[cc[keep]]])
+    order = np.argsort(r)
+    return rows[r[order]], near[cols[c[order]]]
 
 
 @dataclass(frozen=True, slots=True)

@@ -182,6 +182,25 @@ def test_matching_is_optimal_against_brute_force() -> None:
         assert d.sum() == pytest.approx(cost, abs=1e-9)
 
 
+def test_matching_a_whole_map_is_as_good_as_one_assignment_of_everything() -> None:
+    """At a map's scale (pairs that are each other's only partner are paired directly,
+    the rest by the assignment): as many pairs within the gate, and as short in all,
+    as one assignment over every estimate and landmark finds."""
+    rng = np.random.default_rng(7)
+    for spread in (0.5, 2.0, 4.0):
+        truth = rng.uniform(0, 100, size=(100, 2))
+        est = np.vstack([truth[rng.permutation(100)[:90]] + rng.normal(0, spread, (90, 2)),
+                         rng.uniform(0, 100, size=(15, 2))])  # and spurious ones
+        ei, ti = match_landmarks(est, truth, gate=5.0)
+        assert (np.diff(ei) > 0).all() and len(set(ti.tolist())) == ti.size
+        d = np.linalg.norm(est[:, None] - truth[None], axis=2)
+        ok = d <= 5.0
+        r, c = linear_sum_assignment(np.where(ok, d, 1e9))
+        keep = ok[r, c]
+        assert ei.size == keep.sum()
+        assert d[ei, ti].sum() == pytest.approx(d[r[keep], c[keep]].sum(), rel=1e-12)
+
+
 # ---------------------------------------------------------------- errors
 
 
