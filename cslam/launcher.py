@@ -3,8 +3,9 @@
 Each child is a fresh interpreter started with ``subprocess`` (never a fork of this
 process), in its own process group, and asked by the kernel to end if this process
 dies. They meet over Zenoh on 127.0.0.1 only: the world listens on a free port picked
-at start, the others connect to it and listen on ports of their own that gossip
-scouting makes known (multicast scouting is off). The world waits for every agent and
+at start (below the kernel's ephemeral ports, see ``free_port``), the others connect to
+it and listen on ports of their own that gossip scouting makes known (multicast
+scouting is off). The world waits for every agent and
 the recorder, steps to the end and leaves; then the agents and the recorder leave.
 
 Stopping: when the recorder or the world fails, or on Ctrl-C or SIGTERM, every child
@@ -25,6 +26,7 @@ import json
 import logging
 import os
 import queue
+import random
 import signal
 import socket
 import subprocess
@@ -42,10 +44,40 @@ STOP_GRACE_S = 10.0  # how long children may take to leave once the world is don
 POLL_S = 0.05  # how often the children are looked at
 HOST = "127.0.0.1"
 _PR_SET_PDEATHSIG = 1
+# The ports the kernel hands out to sockets bound to port 0 and to outgoing connections
+# (Linux); ``free_port`` picks below them, from PORT_FLOOR on.
+EPHEMERAL_RANGE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+PORT_FLOOR = 20000
+
+
+def ephemeral_ports() -> tuple[int, int] | None:
+    """The kernel's range of ephemeral ports, or None where it cannot be read."""
+    try:
+        low, high = (int(x) for x in EPHEMERAL_RANGE.read_text().split())
+    except (OSError, ValueError):
+        return None
+    return low, high
 
 
 def free_port(host: str = HOST) -> int:
-    """A TCP port that is free on ``host`` now."""
+    """A TCP port that is free on ``host`` now, for a child to listen on.
+
+    It lies below the kernel's ephemeral range where there is room: a port of that
+    range, free now, can go to any socket bound to port 0 or connecting out before the
+    child binds it a second later, and with eight runs starting at once one did (the
+    world could not listen). Below the range only another explicit pick can take it.
+    """
+    span = ephemeral_ports()
+    if span is not None and span[0] > PORT_FLOOR:
+        pick = random.Random()  # not a stream of the simulation
+        for _ in range(100):
+            port = pick.randrange(PORT_FLOOR, span[0])
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+                try:
+                    s.bind((host, port))
+                except OSError:  # in use
+                    continue
+            return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -20,6 +21,7 @@ from agents.agent import Phase
 from agents.gate import SenseGate
 from agents.inbox import Envelope, Inbox
 from agents.process import Recent
+from cslam import launcher
 from protocol import ConsensusDone, Header, ProtocolError, decode, encode, peek
 from protocol.accounting import ANY, COLUMNS, Ledger, traffic_table
 from protocol.bus import Presence
@@ -43,6 +45,48 @@ from tests.factories import (
 from tests.runtime_support import ScriptBus
 
 # --- keys ------------------------------------------------------------------------------
+
+
+def _bindable(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((launcher.HOST, port))
+        except OSError:
+            return False
+    return True
+
+
+def test_a_free_port_lies_below_the_ports_the_kernel_hands_out() -> None:
+    """The world's port is picked a second before the world binds it: a port of the
+    kernel's ephemeral range can meanwhile go to any other socket."""
+    span = launcher.ephemeral_ports()
+    if span is None or span[0] <= launcher.PORT_FLOOR:
+        pytest.skip("no room below this kernel's ephemeral ports")
+    ports = {launcher.free_port() for _ in range(30)}
+    assert all(launcher.PORT_FLOOR <= p < span[0] for p in ports) and len(ports) > 20
+    assert all(_bindable(p) for p in ports)
+
+
+def test_a_port_in_use_is_not_offered(monkeypatch: pytest.MonkeyPatch) -> None:
+    span = launcher.ephemeral_ports()
+    if span is None or span[0] <= launcher.PORT_FLOOR:
+        pytest.skip("no room below this kernel's ephemeral ports")
+    taken, other = launcher.free_port(), launcher.free_port()
+    picks = iter([taken, other])
+    monkeypatch.setattr(launcher.random, "Random",
+                        lambda: SimpleNamespace(randrange=lambda lo, hi: next(picks)))
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as held:
+        held.bind((launcher.HOST, taken))
+        held.listen()
+        assert launcher.free_port() == other
+
+
+@pytest.mark.parametrize("span", [None, (1024, 65535)])
+def test_without_room_below_them_a_free_port_comes_from_the_kernel(
+        monkeypatch: pytest.MonkeyPatch, span: tuple[int, int] | None) -> None:
+    monkeypatch.setattr(launcher, "ephemeral_ports", lambda: span)
+    port = launcher.free_port()
+    assert port > 0 and _bindable(port)
 
 
 def test_keys_are_built_under_the_run_and_parsed_back() -> None:
