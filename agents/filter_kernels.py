@@ -32,6 +32,26 @@ def _wrap_mod(a: float) -> float:
     """To [-pi, pi) as ``se2.wrap_angle`` computes it (a floored modulo)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
+@njit(cache=True, inline="always")
+def _innovation(dx: float, dy: float, sxx: float, sxy: float, syy: float, r00: float,
+                r01: float, r11: float) -> tuple[float, ...]:
+    """For a landmark at (dx, dy) from the robot with covariance (sxx, sxy; sxy, syy):
+    the predicted range r, the Jacobian H = (a, b; c, d) of range and bearing with
+    respect to the landmark, det S and S^-1 = (i00, i01; i01, i11) of the innovation
+    covariance S = H Sigma H^T + R, as ``fastslam.observation_model`` computes them.
+    (``update_known`` keeps its own copy: inlined under its fastmath, this rounds
+    differently.)"""
+    q = max(dx * dx + dy * dy, 1e-9)  # guard a landmark on top of the robot
+    r = math.sqrt(q)
+    a, b, c, d = dx / r, dy / r, -dy / q, dx / q
+    u0, u1 = a * sxx + b * sxy, a * sxy + b * syy
+    w0, w1 = c * sxx + d * sxy, c * sxy + d * syy
+    s00 = u0 * a + u1 * b + r00
+    s01 = u0 * c + u1 * d + r01
+    s11 = w0 * c + w1 * d + r11
+    det = s00 * s11 - s01 * s01
+    return r, a, b, c, d, det, s11 / det, -s01 / det, s00 / det
+
 @njit(cache=True, fastmath=True)
 def predict(poses: np.ndarray, dts: np.ndarray, controls: np.ndarray,
                    noise: np.ndarray, sigma_v: float, sigma_turn: float,
@@ -213,18 +233,10 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
                 continue
             c = cols[k]
             dx, dy = means[i, c, 0] - px, means[i, c, 1] - py
-            q = max(dx * dx + dy * dy, 1e-9)
-            r = math.sqrt(q)
-            a, b, c_, d = dx / r, dy / r, -dy / q, dx / q
-            sxx, sxy, syy = covs[i, c, 0, 0], covs[i, c, 0, 1], covs[i, c, 1, 1]
-            u0, u1 = a * sxx + b * sxy, a * sxy + b * syy
-            w0, w1 = c_ * sxx + d * sxy, c_ * sxy + d * syy
-            s00 = u0 * a + u1 * b + r00
-            s01 = u0 * c_ + u1 * d + r01
-            s11 = w0 * c_ + w1 * d + r11
-            det = s00 * s11 - s01 * s01
+            r, _, _, _, _, det, i00, i01, i11 = _innovation(
+                dx, dy, covs[i, c, 0, 0], covs[i, c, 0, 1], covs[i, c, 1, 1], r00, r01, r11)
             pred[k, 0], pred[k, 1] = r, _wrap_mod(math.atan2(dy, dx) - pth)
-            pred[k, 2], pred[k, 3], pred[k, 4] = s11 / det, -s01 / det, s00 / det
+            pred[k, 2], pred[k, 3], pred[k, 4] = i00, i01, i11
             pred[k, 5] = math.log(det)
             half = 0.5 * (pred[k, 2] - pred[k, 4])
             top = 0.5 * (pred[k, 2] + pred[k, 4]) + math.sqrt(half * half
@@ -292,18 +304,10 @@ def update_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
             updates += 1
             seen[s] = True
             dx, dy = means[i, s, 0] - px, means[i, s, 1] - py
-            q = max(dx * dx + dy * dy, 1e-9)
-            r = math.sqrt(q)
-            a, b, c, d = dx / r, dy / r, -dy / q, dx / q  # H
             c00, c01, c10, c11 = covs[i, s, 0, 0], covs[i, s, 0, 1], covs[i, s, 1, 0], \
                 covs[i, s, 1, 1]
-            u0, u1 = a * c00 + b * c01, a * c01 + b * c11  # H Sigma, as observation_model
-            w0, w1 = c * c00 + d * c01, c * c01 + d * c11
-            s00 = u0 * a + u1 * b + r00
-            s01 = u0 * c + u1 * d + r01
-            s11 = w0 * c + w1 * d + r11
-            det = s00 * s11 - s01 * s01
-            i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+            r, a, b, c, d, det, i00, i01, i11 = _innovation(
+                dx, dy, c00, c01, c11, r00, r01, r11)
             p0, p1 = c00 * a + c01 * b, c00 * c + c01 * d  # Sigma H^T
             p2, p3 = c10 * a + c11 * b, c10 * c + c11 * d
             g0, g1 = p0 * i00 + p1 * i01, p0 * i01 + p1 * i11  # K = Sigma H^T S^-1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import replace
 
 import numpy as np
@@ -24,6 +25,7 @@ from agents.linalg import inv2
 from agents.particles import ParticleSet, find_slots, mint_labels
 from agents.resampling import effective_sample_size, stratified, systematic
 from cslam.metrics import map_metrics, points_to_world
+from protocol.messages import SensorData
 from tests.factories import agent_config, random_particles, scenario_text
 from world.scenario import parse_scenario
 from world.simulation import World
@@ -364,6 +366,33 @@ def test_compiled_kernels_give_the_numpy_reference_results(model: str) -> None:
         np.testing.assert_allclose(a.covs, b.covs, atol=1e-6)
 
 
+def _unknown_association_run(extra: str = "") -> tuple[World, FilterParams, FilterParams]:
+    """One robot's world with unknown association (80 timesteps), and its filter's
+    parameters with the compiled kernels and with numpy alone (30 particles)."""
+    from agents import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    sc = parse_scenario(scenario_text(robots=1, steps=80, method="single",
+                                      association="unknown", extra=extra), "u.toml")
+    world = World(sc, "t")
+    compiled = FilterParams.from_config(replace(world.agent_config(1), particles=30))
+    assert compiled.kernels and not compiled.known
+    return world, compiled, replace(compiled, kernels=False)
+
+
+def _advanced_with_numpy(world: World, numpy_only: FilterParams
+                         ) -> Iterator[tuple[ParticleSet, SensorData]]:
+    """Robot 1's sensor data of each timestep, with 30 particles predicted to it by
+    numpy; what the caller leaves in them is resampled before the next."""
+    ps, rng = ParticleSet.empty(30), np.random.default_rng(5)
+    while (ws := world.step()) is not None:
+        m = ws.sensor[1]
+        ps.poses = predict(ps.poses, m.dts, m.controls, numpy_only, rng)
+        yield ps, m
+        resample_if_needed(ps, numpy_only, rng)
+
+
 @pytest.mark.parametrize(("gate_known", "gate_new"), [(None, None), (None, 60.0), (30.0, None)])
 def test_compiled_unknown_gating_gives_the_numpy_reference_association(
         gate_known: float | None, gate_new: float | None) -> None:
@@ -372,25 +401,14 @@ def test_compiled_unknown_gating_gives_the_numpy_reference_association(
     near-candidates (a wide ``gate_new`` puts many candidates between the gates; a
     ``gate_known`` wider than ``gate_new`` leaves none there, and the kernel's skip of
     pairs beyond the gates must then go by the wider)."""
-    from agents import kernels
-
-    if not kernels.AVAILABLE:
-        pytest.skip("numba is not installed")
-    sc = parse_scenario(scenario_text(robots=1, steps=80, method="single",
-                                      association="unknown"), "u.toml")
-    world = World(sc, "t")
-    compiled = FilterParams.from_config(replace(world.agent_config(1), particles=30))
-    assert compiled.kernels and not compiled.known
+    world, compiled, numpy_only = _unknown_association_run()
     if gate_new is not None:
         compiled = replace(compiled, gate_new=gate_new)
     if gate_known is not None:
         compiled = replace(compiled, gate_known=gate_known)
     numpy_only = replace(compiled, kernels=False)
-    ps, rng = ParticleSet.empty(30), np.random.default_rng(5)
     associated = near = 0
-    while (ws := world.step()) is not None:
-        m = ws.sensor[1]
-        ps.poses = predict(ps.poses, m.dts, m.controls, numpy_only, rng)
+    for ps, m in _advanced_with_numpy(world, numpy_only):
         a = associate_unknown(ps, m.obs, compiled)
         b = associate_unknown(ps, m.obs, numpy_only)
         np.testing.assert_array_equal(a.slot, b.slot)
@@ -400,7 +418,6 @@ def test_compiled_unknown_gating_gives_the_numpy_reference_association(
         associated += int((a.slot >= 0).sum())
         near += int(a.near.sum())
         update_map(ps, b, m.obs, m.obs_ids, numpy_only, 1, m.t, weigh=True)
-        resample_if_needed(ps, numpy_only, rng)
     assert associated > 100
     if gate_new is not None:
         assert near > associated  # candidates near an observation but not updated by it
@@ -413,24 +430,12 @@ def test_the_compiled_unknown_map_update_gives_the_numpy_reference_result(
     existence counts and deletions) against the numpy one, at every timestep of a run
     (advanced with numpy): the same labels, counts and statistics, the same numbers up
     to the last bits of a bearing (math's atan2 and log against numpy's)."""
-    from agents import kernels
-
-    if not kernels.AVAILABLE:
-        pytest.skip("numba is not installed")
-    sc = parse_scenario(scenario_text(robots=1, steps=80, method="single",
-                                      association="unknown",
-                                      extra=f"[sensor]\ndetect_prob = {detect_prob}"), "u.toml")
-    world = World(sc, "t")
-    compiled = FilterParams.from_config(replace(world.agent_config(1), particles=30))
-    assert compiled.kernels and not compiled.known
-    numpy_only = replace(compiled, kernels=False)
-    ps, rng = ParticleSet.empty(30), np.random.default_rng(5)
+    world, compiled, numpy_only = _unknown_association_run(
+        f"[sensor]\ndetect_prob = {detect_prob}")
     associated = deleted = 0
-    while (ws := world.step()) is not None:
-        m = ws.sensor[1]
-        ps.poses = predict(ps.poses, m.dts, m.controls, numpy_only, rng)
+    for ps, m in _advanced_with_numpy(world, numpy_only):
         assoc = associate_unknown(ps, m.obs, numpy_only)
-        a, b = ps.copy(), ps.copy()
+        a, b = ps.copy(), ps
         got = update_map(a, assoc, m.obs, m.obs_ids, compiled, 1, m.t, weigh=weigh)
         want = update_map(b, assoc, m.obs, m.obs_ids, numpy_only, 1, m.t, weigh=weigh)
         assert got == want
@@ -441,6 +446,4 @@ def test_the_compiled_unknown_map_update_gives_the_numpy_reference_result(
         np.testing.assert_allclose(a.covs, b.covs, rtol=0, atol=1e-12)
         associated += want.associated
         deleted += want.deleted
-        ps = b
-        resample_if_needed(ps, numpy_only, rng)
     assert associated > 1000 and deleted > 0
