@@ -10,12 +10,19 @@ subscriptions). Every publication is reliable and blocks under congestion rather
 drop (lock-step runs must lose nothing). Zenoh may still drop a message carried in shared
 memory (a buffer it judges dead, under CPU starvation, or whose sender has exited), so
 whoever waits for a message asks its sender again (``History``, ``query``).
+
+Zenoh's threads are not Python's: for each callback, the binding (pyo3) makes a Python
+thread state and deletes it after, and with it the frame stack it maps, so every
+message cost an mmap, its page faults and an munmap (with its TLB shootdowns). The
+first callback on each Zenoh thread keeps that thread's state for the life of the
+process (``_keep_thread_state``): receiving a 146 kB set took 20% less CPU.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import ctypes
 import logging
 import queue
 import signal
@@ -139,9 +146,26 @@ def _key_of(sample: zenoh.Sample) -> Key | None:
         return None
 
 
+_KEPT: set[int] = set()  # the threads whose Python thread state is kept
+
+
+def _keep_thread_state() -> None:
+    """Keep the calling thread's Python state after the callback that runs now: one more
+    hold of the GIL state, never released, so that releasing the binding's hold at the
+    callback's end does not delete it (nor does it keep the GIL: the binding releases
+    that as it would)."""
+    ctypes.pythonapi.PyGILState_Ensure()
+    _KEPT.add(threading.get_ident())
+
+
 def _direct(call: Callable[[Any], None]) -> zenoh.handlers.Callback:
     """``call`` as a callback run on Zenoh's own thread, in arrival order."""
-    return zenoh.handlers.Callback(call, indirect=False)
+    def run(arg: Any) -> None:
+        if threading.get_ident() not in _KEPT:
+            _keep_thread_state()
+        call(arg)
+
+    return zenoh.handlers.Callback(run, indirect=False)
 
 
 @contextlib.contextmanager
