@@ -271,7 +271,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         live = args.dashboard and not args.quiet
         children = plan(scenario_robot_ids(scenario), world_options, run, out.absolute(),
                         _deadline(args), args.zenoh_config,
-                        progress=not (args.quiet or live))
+                        progress=not (args.quiet or live), batch=not args.realtime)
         with registered(run, children.endpoint, out.absolute()):
             if live:
                 with _run_dashboard(children.endpoint, run, args.zenoh_config,

@@ -89,6 +89,36 @@ def test_without_room_below_them_a_free_port_comes_from_the_kernel(
     assert port > 0 and _bindable(port)
 
 
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="Linux scheduling policies")
+def test_a_child_started_for_a_lockstep_run_is_under_batch_scheduling() -> None:
+    # An agent that waits for a world nobody started: alive long enough to look at.
+    argv = ["agent", "--id=1", "--run=sched", "--log-level=error", "--connect-timeout=30",
+            f"--connect=tcp/{launcher.HOST}:{launcher.free_port()}"]
+    with launcher.Launch() as launch:
+        batch, normal = launch.start("batch", argv, batch=True), launch.start("normal", argv)
+        assert os.sched_getscheduler(batch.proc.pid) == os.SCHED_BATCH
+        assert os.sched_getscheduler(normal.proc.pid) == os.SCHED_OTHER
+
+
+@pytest.mark.parametrize("batch", [True, False])
+def test_a_run_starts_every_child_as_its_plan_says(batch: bool) -> None:
+    started: list[tuple[str, bool]] = []
+
+    class Launch:
+        relay = None
+
+        def start(self, name: str, argv: list[str], batch: bool = False) -> launcher.Child:
+            started.append((argv[0], batch))
+            done = SimpleNamespace(poll=lambda: 0, returncode=0)
+            return launcher.Child(name, done)  # type: ignore[arg-type]
+
+    children = launcher.plan([1, 2], ["--scenario=x"], "r", Path("out"), 1.0, None,
+                             progress=False, batch=batch)
+    assert launcher._supervise(Launch(), children, None) == ([], False)  # type: ignore[arg-type]
+    assert started == [("world", batch), ("record", batch), ("agent", batch),
+                       ("agent", batch)]
+
+
 def test_keys_are_built_under_the_run_and_parsed_back() -> None:
     assert robot_world_key("r1", 3, "sense") == "cslam/r1/world/3/sense"
     assert world_key("r1", "truth") == "cslam/r1/world/truth"
