@@ -52,7 +52,7 @@ def scaling_figure(result: dict[str, Any], path: Path) -> Path:
                 label="separate 4-robot runs at once")
     first = result["scaling_detail"][str(robots[0])]["wall_s_per_timestep"]["median"]
     axes[0, 0].plot(robots, [first * k / robots[0] for k in robots], "--", color="grey",
-                    label="linear from 4")
+                    label=f"linear from {robots[0]}")
     axes[0, 0].legend()
     fig.suptitle("cslam run, lock-step, on this machine")
     return save(fig, path)
@@ -87,16 +87,31 @@ def writable(path: Path, option: str) -> None:
 
 
 def bench(args: argparse.Namespace) -> int:
+    """Measure, and write what was measured: all of it, or on Ctrl-C what was done by
+    then (then ``KeyboardInterrupt`` goes on up). A run that failed is left out and
+    listed; the exit code is then 1."""
     from cslam.measure import run_bench
 
     path = args.json or Path("bench.json")
     png = args.png or path.with_suffix(".png")
     writable(path, "--json")
     writable(png, "--png")
-    result = run_bench(args.quick)
+    result: dict[str, Any] = {}
+    try:
+        run_bench(args.quick, result)
+    except KeyboardInterrupt:
+        path.write_text(json.dumps({**result, "interrupted": True}, indent=2))
+        print(f"cslam bench: the figures measured so far are in {path}", file=sys.stderr)
+        raise
     path.write_text(json.dumps(result, indent=2))
-    png = scaling_figure(result, png)
-    print(f"figures in {path} and {png}")
+    written = [str(path)]
+    if result.get("scaling_detail"):
+        written.append(str(scaling_figure(result, png)))
+    print(f"figures in {' and '.join(written)}")
+    if result["failed"]:
+        print(f"cslam bench: {len(result['failed'])} run(s) failed and are left out (listed "
+              f"under \"failed\" in {path})", file=sys.stderr)
+        return 1
     return 0
 
 

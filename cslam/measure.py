@@ -374,15 +374,31 @@ def _start_run(args: list[str], out: Path) -> subprocess.Popen[bytes]:
                             stdout=subprocess.DEVNULL)
 
 
+class RunFailed(Exception):
+    """A `cslam run` of the bench did not end well; ``str(err)`` is one line."""
+
+
 def _finished(proc: subprocess.Popen[bytes], out: Path) -> dict:
-    """The summary of a run started by ``_start_run``, once it has ended well."""
+    """The summary of a run started by ``_start_run``, once it has ended well; raises
+    ``RunFailed`` otherwise (what the run said is on standard error already)."""
+    args = " ".join(str(a) for a in proc.args[3:])  # type: ignore[index]
     if proc.wait() != 0:
-        raise subprocess.CalledProcessError(proc.returncode, proc.args)
-    return json.loads((out / "summary.json").read_text())
+        raise RunFailed(f"`cslam {args}` exited with code {proc.returncode}")
+    try:
+        return json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError) as err:
+        raise RunFailed(f"`cslam {args}` left no readable summary: {err}") from None
+
+
+def failed(failures: list[str], err: RunFailed) -> None:
+    """Say that a measurement failed, and keep it in ``failures``: the bench goes on
+    with the others."""
+    print(f"  failed: {err}; going on", flush=True)
+    failures.append(str(err))
 
 
 def timed_run(args: list[str]) -> tuple[float, dict]:
-    """Wall seconds of a `cslam run` and its summary."""
+    """Wall seconds of a `cslam run` and its summary; raises ``RunFailed``."""
     with tempfile.TemporaryDirectory() as work:
         out = Path(work) / "r"
         started = time.perf_counter()
@@ -390,11 +406,13 @@ def timed_run(args: list[str]) -> tuple[float, dict]:
         return time.perf_counter() - started, summary
 
 
-def simultaneous(runs: int, scenario: str, steps: int, repeats: int) -> dict[str, float]:
+def simultaneous(runs: int, scenario: str, steps: int, repeats: int,
+                 failures: list[str]) -> dict[str, float] | None:
     """Wall seconds per timestep of ``runs`` separate `cslam run`s of ``scenario``,
     started at once (median, min and max over runs and repeats, each from its first
     timestep to its last): the work of as many teams in one run, without a shared mesh,
-    world or recorder, so what sharing the machine alone costs."""
+    world or recorder, so what sharing the machine alone costs. A run that fails goes
+    to ``failures``; None if every one did."""
     per_step = []
     for _ in range(repeats):
         with tempfile.TemporaryDirectory() as work:
@@ -402,29 +420,42 @@ def simultaneous(runs: int, scenario: str, steps: int, repeats: int) -> dict[str
             procs = [_start_run([f"--scenario={scenario}", f"--steps={steps}"], out)
                      for out in outs]
             try:
-                summaries = [_finished(p, out) for p, out in zip(procs, outs, strict=True)]
-            finally:  # on a failed run, the others are not left running
+                for p, out in zip(procs, outs, strict=True):
+                    try:
+                        s = _finished(p, out)
+                    except RunFailed as err:
+                        failed(failures, err)
+                        continue
+                    per_step.append(s["totals"]["wall_s"] / s["totals"]["steps"])
+            finally:  # interrupted, the bench leaves no run behind
                 for p in procs:
                     p.kill()
                     p.wait()
-        per_step += [s["totals"]["wall_s"] / s["totals"]["steps"] for s in summaries]
-    return stats(per_step)
+    return stats(per_step) if per_step else None
 
 
-def scaling(scenarios: dict[int, str], steps: int, repeats: int) -> dict[str, Any]:
+def scaling(scenarios: dict[int, str], steps: int, repeats: int,
+            failures: list[str]) -> dict[str, Any]:
     """Wall seconds per timestep and real-time factor of `cslam run` (lock-step) on
-    each scenario, by robot count."""
+    each scenario, by robot count; a run that fails goes to ``failures``, a robot count
+    none of whose runs ended well is left out."""
     out: dict[str, Any] = {}
     for k, scenario in scenarios.items():
         walls, per_step, rtf = [], [], []
         for _ in range(repeats):
-            wall, summary = timed_run([f"--scenario={scenario}", f"--steps={steps}"])
+            try:
+                wall, summary = timed_run([f"--scenario={scenario}", f"--steps={steps}"])
+            except RunFailed as err:
+                failed(failures, err)
+                continue
             done, run_wall = summary["totals"]["steps"], summary["totals"]["wall_s"]
             walls.append(wall)
             # Per timestep from the first timestep on: process start-up (k agents
             # importing numpy and friends) is a one-off that short runs would smear in.
             per_step.append(run_wall / done)
             rtf.append(0.2 * done / run_wall)
+        if not walls:
+            continue
         out[str(k)] = {"wall_s": stats(walls), "wall_s_per_timestep": stats(per_step),
                        "realtime_factor": stats(rtf), "steps": steps}
         print(f"  {k:2d} robots: {shown(out[str(k)]['wall_s_per_timestep'], ' s', 3)} "
@@ -440,11 +471,14 @@ def repeat(f: Callable[[], float], times: int) -> dict[str, float]:
     return stats([f() for _ in range(times)])
 
 
-def run_bench(quick: bool) -> dict[str, Any]:
-    """Every figure, printed as it comes; the dict is what the JSON file holds."""
+def run_bench(quick: bool, result: dict[str, Any]) -> None:
+    """Every figure, printed as it comes, into ``result`` (what the JSON file holds:
+    interrupted, the figures measured so far). A `cslam run` that fails is said and
+    listed under ``failed``; the bench goes on without it."""
     reps = 1 if quick else 5
     rng = np.random.default_rng(1)
-    result: dict[str, Any] = {"quick": quick}
+    failures: list[str] = []
+    result.update(quick=quick, failed=failures)
     print("FastSLAM timestep, ms: median [min, max]", flush=True)
     grid = []
     for known in (False, True):
@@ -492,39 +526,43 @@ def run_bench(quick: bool) -> dict[str, Any]:
           f"(target <= 0.35); map error {ratio['full_map_error_m']:.3f} -> "
           f"{ratio['compact_map_error_m']:.3f} m, ATE {ratio['full_ate_m']:.3f} -> "
           f"{ratio['compact_ate_m']:.3f} m", flush=True)
-    runs = [timed_run([]) for _ in range(1 if quick else 3)]
-    walls = [wall for wall, _ in runs]
-    run_walls = [summary["totals"]["wall_s"] for _, summary in runs]
-    simulated = 0.2 * runs[0][1]["totals"]["steps"]
-    result["realtime_factor"] = simulated / statistics.median(run_walls)
-    result["realtime_factor_with_startup"] = simulated / statistics.median(walls)
-    result["default_run_wall_s"] = stats(walls)
-    result["default_run_timesteps_wall_s"] = stats(run_walls)
-    print(f"default cslam run: {shown(stats(walls), ' s', 1)} in all, "
-          f"{shown(stats(run_walls), ' s', 1)} from the first timestep to the last; "
-          f"real-time factor {result['realtime_factor']:.1f} (target >= 10), "
-          f"{result['realtime_factor_with_startup']:.1f} with start-up", flush=True)
+    runs = []
+    for _ in range(1 if quick else 3):
+        try:
+            runs.append(timed_run([]))
+        except RunFailed as err:
+            failed(failures, err)
+    if runs:
+        walls = [wall for wall, _ in runs]
+        run_walls = [summary["totals"]["wall_s"] for _, summary in runs]
+        simulated = 0.2 * runs[0][1]["totals"]["steps"]
+        result["realtime_factor"] = simulated / statistics.median(run_walls)
+        result["realtime_factor_with_startup"] = simulated / statistics.median(walls)
+        result["default_run_wall_s"] = stats(walls)
+        result["default_run_timesteps_wall_s"] = stats(run_walls)
+        print(f"default cslam run: {shown(stats(walls), ' s', 1)} in all, "
+              f"{shown(stats(run_walls), ' s', 1)} from the first timestep to the last; "
+              f"real-time factor {result['realtime_factor']:.1f} (target >= 10), "
+              f"{result['realtime_factor_with_startup']:.1f} with start-up", flush=True)
     steps, repeats = (90, 2) if quick else (150, 3)
     print("cslam run vs robot count (lock-step), separate teams of 4 (teams*): wall s per "
           "timestep", flush=True)
-    teams = scaling(TEAMS, steps, repeats)
+    teams = scaling(TEAMS, steps, repeats, failures)
     print("the same, one team (tiles*)", flush=True)
-    one = {"4": teams["4"],  # the paper scenario is the 4-robot point of both
-           **scaling(ONE_TEAM, steps, repeats)}
+    one = {**{k: v for k, v in teams.items() if k == "4"},  # the 4-robot point of both
+           **scaling(ONE_TEAM, steps, repeats, failures)}
     for key, detail in (("scaling", teams), ("scaling_one_team", one)):
         result[f"{key}_detail"] = detail
         result[key] = {k: v["wall_s_per_timestep"]["median"] for k, v in detail.items()}
     print("separate 4-robot runs (paper) at once, as many as teams: wall s per timestep "
           "of each", flush=True)
     apart: dict[str, Any] = {}
-    for k in TEAMS:
-        if k > 4:
-            apart[str(k)] = simultaneous(k // 4, TEAMS[4], steps, repeats)
-            print(f"  {k // 4} runs ({k:2d} robots): {shown(apart[str(k)], ' s', 3)}",
-                  flush=True)
     result["scaling_apart_detail"] = apart
+    for k in TEAMS:
+        if k > 4 and (s := simultaneous(k // 4, TEAMS[4], steps, repeats, failures)):
+            apart[str(k)] = s
+            print(f"  {k // 4} runs ({k:2d} robots): {shown(s, ' s', 3)}", flush=True)
     result["scaling_apart"] = {k: v["median"] for k, v in apart.items()}
-    return result
 
 
 if __name__ == "__main__":  # the other agent of ``zenoh_iteration_ms``

@@ -2,19 +2,24 @@
 
 from __future__ import annotations
 
+import argparse
+import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+from cslam import bench, measure
 from cslam.bench import scaling_figure
 from cslam.measure import (
     Exchange,
     bytes_per_iteration,
     codec_ms,
     consensus_local_ms,
+    scaling,
     simultaneous,
     zenoh_iteration_ms,
 )
@@ -63,8 +68,72 @@ def test_the_local_consensus_iteration_times_real_iterations() -> None:
 
 def test_separate_runs_at_once_are_timed_per_timestep() -> None:
     # A timestep of two paper runs at once takes some 0.015 s here, 20 of them 0.3 s.
-    s = simultaneous(2, "paper", steps=20, repeats=1)
-    assert 0.0 < s["min"] <= s["median"] <= s["max"] < 0.1
+    failures: list[str] = []
+    s = simultaneous(2, "paper", steps=20, repeats=1, failures=failures)
+    assert s is not None and 0.0 < s["min"] <= s["median"] <= s["max"] < 0.1
+    assert failures == []
+
+
+def _fake_runs(monkeypatch: pytest.MonkeyPatch, failing: str) -> None:
+    """`cslam run` stand-ins: a run of scenario ``failing`` exits 3, any other writes
+    a summary of 5 timesteps in 0.05 s."""
+    def start(args: list[str], out: Path) -> subprocess.Popen[bytes]:
+        code = ("import sys; sys.exit(3)" if f"--scenario={failing}" in args else
+                "import json, pathlib, sys; p = pathlib.Path(sys.argv[1]); p.mkdir(); "
+                "(p / 'summary.json').write_text(json.dumps("
+                "{'totals': {'steps': 5, 'wall_s': 0.05}}))")
+        return subprocess.Popen([sys.executable, "-c", code, str(out), "run", *args])
+
+    monkeypatch.setattr(measure, "_start_run", start)
+
+
+def test_a_failed_run_is_left_out_listed_and_the_bench_goes_on(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    _fake_runs(monkeypatch, failing="teams8")
+    failures: list[str] = []
+    out = scaling({4: "paper", 8: "teams8", 16: "teams16"}, steps=5, repeats=2,
+                  failures=failures)
+    assert sorted(out) == ["16", "4"]
+    assert out["4"]["wall_s_per_timestep"]["median"] == pytest.approx(0.01)
+    assert len(failures) == 2
+    assert all("--scenario=teams8" in f and "exited with code 3" in f for f in failures)
+    assert simultaneous(2, "teams8", steps=5, repeats=1, failures=failures) is None
+    assert len(failures) == 4
+    apart = simultaneous(2, "paper", steps=5, repeats=1, failures=failures)
+    assert apart is not None and apart["median"] == pytest.approx(0.01)
+
+
+def _bench(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fill: Any) -> tuple[int, Path]:
+    monkeypatch.setattr(measure, "run_bench", fill)
+    path = tmp_path / "b.json"
+    code = bench.bench(argparse.Namespace(json=path, png=None, quick=True))
+    return code, path
+
+
+def test_a_bench_with_a_failed_run_writes_the_rest_and_says_so(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    def fill(quick: bool, result: dict[str, Any]) -> None:
+        result.update(quick=quick, failed=["`cslam run --scenario=teams8` exited with code 3"],
+                      realtime_factor=10.5, scaling_detail={})
+
+    code, path = _bench(tmp_path, monkeypatch, fill)
+    assert code == 1
+    assert json.loads(path.read_text())["realtime_factor"] == 10.5
+    assert not path.with_suffix(".png").exists()  # no scaling curve to draw
+    assert "1 run(s) failed and are left out" in capsys.readouterr().err
+
+
+def test_an_interrupted_bench_writes_the_figures_measured_so_far(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def fill(quick: bool, result: dict[str, Any]) -> None:
+        result.update(quick=quick, failed=[], filter_us_per_control_step=15.0)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _bench(tmp_path, monkeypatch, fill)
+    written = json.loads((tmp_path / "b.json").read_text())
+    assert written["filter_us_per_control_step"] == 15.0 and written["interrupted"]
 
 
 @pytest.mark.parametrize(("args", "line"), [
