@@ -109,10 +109,11 @@ def start_observer(connect: list[str], listen: list[str], run: str, out: Path,
 
 
 def arrivals(path: Path) -> dict[int, dict[int, float]]:
-    """robot -> timestep -> when its report first arrived."""
+    """robot -> timestep -> when its report first arrived (the observer may be in the
+    middle of a line: what follows the last newline is not read)."""
     found: dict[int, dict[int, float]] = {}
     if path.exists():
-        for line in path.read_text().splitlines():
+        for line in path.read_text().split("\n")[:-1]:
             when, robot, t = line.split()
             found.setdefault(int(robot), {}).setdefault(int(t), float(when))
     return found
