@@ -437,27 +437,34 @@ def simultaneous(runs: int, scenario: str, steps: int, repeats: int,
 def scaling(scenarios: dict[int, str], steps: int, repeats: int,
             failures: list[str]) -> dict[str, Any]:
     """Wall seconds per timestep and real-time factor of `cslam run` (lock-step) on
-    each scenario, by robot count; a run that fails goes to ``failures``, a robot count
-    none of whose runs ended well is left out."""
-    out: dict[str, Any] = {}
-    for k, scenario in scenarios.items():
-        walls, per_step, rtf = [], [], []
-        for _ in range(repeats):
+    each scenario, by robot count. The repeats go round the scenarios in turn, so that
+    the machine's drift falls on every robot count alike and their ratios hold. A run
+    that fails goes to ``failures``; a robot count none of whose runs ended well is left
+    out."""
+    walls: dict[int, list[float]] = {k: [] for k in scenarios}
+    per_step: dict[int, list[float]] = {k: [] for k in scenarios}
+    rtf: dict[int, list[float]] = {k: [] for k in scenarios}
+    for i in range(repeats):
+        for k, scenario in scenarios.items():
             try:
                 wall, summary = timed_run([f"--scenario={scenario}", f"--steps={steps}"])
             except RunFailed as err:
                 failed(failures, err)
                 continue
             done, run_wall = summary["totals"]["steps"], summary["totals"]["wall_s"]
-            walls.append(wall)
+            walls[k].append(wall)
             # Per timestep from the first timestep on: process start-up (k agents
             # importing numpy and friends) is a one-off that short runs would smear in.
-            per_step.append(run_wall / done)
-            rtf.append(0.2 * done / run_wall)
-        if not walls:
+            per_step[k].append(run_wall / done)
+            rtf[k].append(0.2 * done / run_wall)
+            print(f"  {k:2d} robots, run {i + 1} of {repeats}: {run_wall / done:.4f} s per "
+                  "timestep", flush=True)
+    out: dict[str, Any] = {}
+    for k in scenarios:
+        if not walls[k]:
             continue
-        out[str(k)] = {"wall_s": stats(walls), "wall_s_per_timestep": stats(per_step),
-                       "realtime_factor": stats(rtf), "steps": steps}
+        out[str(k)] = {"wall_s": stats(walls[k]), "wall_s_per_timestep": stats(per_step[k]),
+                       "realtime_factor": stats(rtf[k]), "steps": steps}
         print(f"  {k:2d} robots: {shown(out[str(k)]['wall_s_per_timestep'], ' s', 3)} "
               f"per timestep, real-time factor {shown(out[str(k)]['realtime_factor'])}",
               flush=True)

@@ -74,10 +74,14 @@ def test_separate_runs_at_once_are_timed_per_timestep() -> None:
     assert failures == []
 
 
-def _fake_runs(monkeypatch: pytest.MonkeyPatch, failing: str) -> None:
+def _fake_runs(monkeypatch: pytest.MonkeyPatch, failing: str) -> list[str]:
     """`cslam run` stand-ins: a run of scenario ``failing`` exits 3, any other writes
-    a summary of 5 timesteps in 0.05 s."""
+    a summary of 5 timesteps in 0.05 s. Returns the list of their arguments, filled as
+    they start."""
+    started: list[str] = []
+
     def start(args: list[str], out: Path) -> subprocess.Popen[bytes]:
+        started.append(" ".join(args))
         code = ("import sys; sys.exit(3)" if f"--scenario={failing}" in args else
                 "import json, pathlib, sys; p = pathlib.Path(sys.argv[1]); p.mkdir(); "
                 "(p / 'summary.json').write_text(json.dumps("
@@ -85,6 +89,15 @@ def _fake_runs(monkeypatch: pytest.MonkeyPatch, failing: str) -> None:
         return subprocess.Popen([sys.executable, "-c", code, str(out), "run", *args])
 
     monkeypatch.setattr(measure, "_start_run", start)
+    return started
+
+
+def test_the_scaling_runs_take_turns_so_that_drift_spares_the_ratios(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    started = _fake_runs(monkeypatch, failing="none")
+    out = scaling({4: "paper", 32: "teams32"}, steps=5, repeats=2, failures=[])
+    assert started == ["--scenario=paper --steps=5", "--scenario=teams32 --steps=5"] * 2
+    assert sorted(out) == ["32", "4"]
 
 
 def test_a_failed_run_is_left_out_listed_and_the_bench_goes_on(
