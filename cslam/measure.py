@@ -381,13 +381,15 @@ class RunFailed(Exception):
 def _finished(proc: subprocess.Popen[bytes], out: Path) -> dict:
     """The summary of a run started by ``_start_run``, once it has ended well; raises
     ``RunFailed`` otherwise (what the run said is on standard error already)."""
-    args = " ".join(str(a) for a in proc.args[3:])  # type: ignore[index]
+    def command() -> str:
+        return " ".join(str(a) for a in proc.args[3:])  # type: ignore[index]
+
     if proc.wait() != 0:
-        raise RunFailed(f"`cslam {args}` exited with code {proc.returncode}")
+        raise RunFailed(f"`cslam {command()}` exited with code {proc.returncode}")
     try:
         return json.loads((out / "summary.json").read_text())
     except (OSError, ValueError) as err:
-        raise RunFailed(f"`cslam {args}` left no readable summary: {err}") from None
+        raise RunFailed(f"`cslam {command()}` left no readable summary: {err}") from None
 
 
 def failed(failures: list[str], err: RunFailed) -> None:
@@ -404,6 +406,15 @@ def timed_run(args: list[str]) -> tuple[float, dict]:
         started = time.perf_counter()
         summary = _finished(_start_run(args, out), out)
         return time.perf_counter() - started, summary
+
+
+def attempt(args: list[str], failures: list[str]) -> tuple[float, dict] | None:
+    """``timed_run``, or None once a failure is said and kept in ``failures``."""
+    try:
+        return timed_run(args)
+    except RunFailed as err:
+        failed(failures, err)
+        return None
 
 
 def simultaneous(runs: int, scenario: str, steps: int, repeats: int,
@@ -446,11 +457,10 @@ def scaling(scenarios: dict[int, str], steps: int, repeats: int,
     rtf: dict[int, list[float]] = {k: [] for k in scenarios}
     for i in range(repeats):
         for k, scenario in scenarios.items():
-            try:
-                wall, summary = timed_run([f"--scenario={scenario}", f"--steps={steps}"])
-            except RunFailed as err:
-                failed(failures, err)
+            if (timed := attempt([f"--scenario={scenario}", f"--steps={steps}"],
+                                 failures)) is None:
                 continue
+            wall, summary = timed
             done, run_wall = summary["totals"]["steps"], summary["totals"]["wall_s"]
             walls[k].append(wall)
             # Per timestep from the first timestep on: process start-up (k agents
@@ -533,12 +543,7 @@ def run_bench(quick: bool, result: dict[str, Any]) -> None:
           f"(target <= 0.35); map error {ratio['full_map_error_m']:.3f} -> "
           f"{ratio['compact_map_error_m']:.3f} m, ATE {ratio['full_ate_m']:.3f} -> "
           f"{ratio['compact_ate_m']:.3f} m", flush=True)
-    runs = []
-    for _ in range(1 if quick else 3):
-        try:
-            runs.append(timed_run([]))
-        except RunFailed as err:
-            failed(failures, err)
+    runs = [r for _ in range(1 if quick else 3) if (r := attempt([], failures))]
     if runs:
         walls = [wall for wall, _ in runs]
         run_walls = [summary["totals"]["wall_s"] for _, summary in runs]
@@ -556,8 +561,9 @@ def run_bench(quick: bool, result: dict[str, Any]) -> None:
           "timestep", flush=True)
     teams = scaling(TEAMS, steps, repeats, failures)
     print("the same, one team (tiles*)", flush=True)
-    one = {**{k: v for k, v in teams.items() if k == "4"},  # the 4-robot point of both
-           **scaling(ONE_TEAM, steps, repeats, failures)}
+    # The paper scenario is the 4-robot point of both.
+    one = ({"4": teams["4"]} if "4" in teams else {}) | scaling(ONE_TEAM, steps, repeats,
+                                                                failures)
     for key, detail in (("scaling", teams), ("scaling_one_team", one)):
         result[f"{key}_detail"] = detail
         result[key] = {k: v["wall_s_per_timestep"]["median"] for k, v in detail.items()}

@@ -146,7 +146,9 @@ def _key_of(sample: zenoh.Sample) -> Key | None:
         return None
 
 
-_KEPT: set[int] = set()  # the threads whose Python thread state is kept
+# Set on a thread whose Python thread state is kept (a thread-local lives in the
+# thread state, so a thread state made afresh does not have it).
+_KEPT = threading.local()
 
 
 def _keep_thread_state() -> None:
@@ -155,13 +157,13 @@ def _keep_thread_state() -> None:
     callback's end does not delete it (nor does it keep the GIL: the binding releases
     that as it would)."""
     ctypes.pythonapi.PyGILState_Ensure()
-    _KEPT.add(threading.get_ident())
+    _KEPT.done = True
 
 
 def _direct(call: Callable[[Any], None]) -> zenoh.handlers.Callback:
     """``call`` as a callback run on Zenoh's own thread, in arrival order."""
     def run(arg: Any) -> None:
-        if threading.get_ident() not in _KEPT:
+        if not getattr(_KEPT, "done", False):
             _keep_thread_state()
         call(arg)
 
