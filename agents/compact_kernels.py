@@ -12,7 +12,8 @@ thresholds are float32 too, as numpy makes a Python float that meets a float32 a
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from protocol.jit import njit
 
 # The values of agents.compact, as float32 (numpy compares float32 arrays with them so).
 CHANGE_M = np.float32(1e-3)

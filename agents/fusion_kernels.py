@@ -11,7 +11,8 @@ this module imports numba. Its kernels call nothing of another file (as
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from protocol.jit import njit
 
 
 @njit(cache=True)

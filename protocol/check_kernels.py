@@ -8,7 +8,8 @@ with, and uses it where numba is missing. This module imports numba.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from protocol.jit import njit
 
 OK, MEANS_NOT_FINITE, COVS_NOT_FINITE, NOT_SYMMETRIC, NOT_POSITIVE, BAD_LABEL = range(6)
 

@@ -41,9 +41,27 @@ def test_a_new_process_loads_every_kernel_from_the_cache() -> None:
     assert hits >= 8
 
 
-def test_an_agent_process_starts_without_scipy_optimize() -> None:
-    # Importing it costs an agent a tenth of its start-up; the assignment it was for is
-    # compiled (agents.fusion_kernels.assign).
+def test_an_agent_process_starts_without_scipy_optimize_or_linalg() -> None:
+    # scipy.optimize cost an agent a tenth of its start-up (the assignment it was for is
+    # compiled: agents.fusion_kernels.assign), and scipy.linalg, which numba's check for
+    # a BLAS imports, a fifth (protocol.jit keeps that check from it).
     code = ("import sys, cslam.cli, agents.process; from agents import kernels; "
-            "kernels.warm_up(); print('scipy.optimize' in sys.modules)")
-    assert in_new_process(code) == ["False"]
+            "kernels.warm_up(); print('scipy.optimize' in sys.modules, "
+            "'scipy.linalg' in sys.modules)")
+    assert in_new_process(code) == ["False", "False"]
+
+
+DOT = """
+import sys
+import numpy as np
+from protocol.jit import njit
+@njit
+def dot(a):
+    return np.dot(a, a)
+print('scipy.linalg' in sys.modules, dot(np.ones(3)), 'scipy.linalg' in sys.modules)
+"""
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_a_kernel_may_still_call_blas_which_then_brings_scipy_linalg() -> None:
+    assert in_new_process(DOT) == ["False", "3.0", "True"]
