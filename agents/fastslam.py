@@ -9,14 +9,13 @@ landmark slots and Z observations.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from agents import kernels
 from agents.particles import COUNT_MAX, ParticleSet, find_slots, mint_labels
-from agents.resampling import RESAMPLERS, effective_sample_size
+from agents.resampling import effective_sample_size, resample, uniforms
 from agents.se2 import wrap_angle
 from protocol.messages import AgentConfig
 
@@ -38,7 +37,7 @@ class FilterParams:
     gate_new: float
     known: bool
     resample_ess: float
-    resampler: Callable[[np.ndarray, np.random.Generator], np.ndarray]
+    resampler: str  # "systematic" or "stratified"
     proposal: str = "fastslam1"  # or "fastslam2"
     detect_prob: float = 1.0  # chance that a landmark in range and view is measured
     kernels: bool = kernels.AVAILABLE  # compiled loops where they apply (1.0, fusion)
@@ -57,7 +56,7 @@ class FilterParams:
             gate_new=cfg.gate_new,
             known=cfg.association == "known",
             resample_ess=cfg.resample_ess,
-            resampler=RESAMPLERS[cfg.resampler],
+            resampler=cfg.resampler,
             proposal=cfg.proposal,
             detect_prob=cfg.detect_prob,
         )
@@ -549,7 +548,7 @@ def resample_if_needed(ps: ParticleSet, p: FilterParams, rng: np.random.Generato
     w = ps.weights()
     if not force and effective_sample_size(w) >= p.resample_ess * ps.n:
         return False
-    ps.select(p.resampler(w, rng))
+    ps.select(resample(p.resampler, w, rng))
     return True
 
 
@@ -580,13 +579,14 @@ def _compiled_known_step(ps: ParticleSet, dts: np.ndarray, controls: np.ndarray,
         kernels.slam().predict(ps.poses, dts, controls, noise, p.sigma_v, p.sigma_turn,
                                p.wheelbase, p.motion_model == "bicycle")
     ids = obs_ids.astype(np.int64)
-    missing, ess = kernels.slam().update_known(
-        ps.poses, ps.means, ps.covs, ps.labels, ps.log_w, ps.capacity, obs, ids,
+    missing, updated, created, ess = kernels.slam().update_known(
+        ps.poses, ps.means, ps.covs, ps.labels, ps.counts, ps.log_w, ps.capacity, obs, ids,
         p.R[0, 0], p.R[0, 1], p.R[1, 1])
-    new_n, new_z = np.nonzero(missing)
-    if new_n.size:
+    if updated + created < missing.size:  # particles out of free slots: grow the set
+        new_n, new_z = np.nonzero(missing)
         means, covs = init_landmarks(ps.poses[new_n], obs[new_z], p.R)
         ps.insert(new_n, means, covs, ids[new_z], 1)
+        created += new_n.size
     if ess < p.resample_ess * ps.n:
-        ps.select(p.resampler(np.exp(ps.log_w), rng))
-    return ObserveStats(int(missing.size - new_n.size), int(new_n.size), 0)
+        ps.select(kernels.slam().resample(ps.log_w, uniforms(p.resampler, ps.n, rng)))
+    return ObserveStats(updated, created, 0)

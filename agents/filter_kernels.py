@@ -80,26 +80,35 @@ def predict(poses: np.ndarray, dts: np.ndarray, controls: np.ndarray,
 
 @njit(cache=True, fastmath=True)
 def update_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
-                        labels: np.ndarray, log_w: np.ndarray,
+                        labels: np.ndarray, counts: np.ndarray, log_w: np.ndarray,
                         width: int, obs: np.ndarray, ids: np.ndarray,
-                        r00: float, r01: float, r11: float) -> tuple[np.ndarray, float]:
+                        r00: float, r01: float, r11: float
+                        ) -> tuple[np.ndarray, int, int, float]:
     """In place: per particle and observation, the EKF update (Joseph form) of the
     landmark labelled with the observation's id and the log-likelihood (14) added
-    to the weight; then the weights are normalised. Returns which (particle,
-    observation) found no landmark, and the effective sample size.
+    to the weight, or, where the particle has no such landmark, a new one in its next
+    free slot (as ``fastslam.init_landmarks`` and ``ParticleSet.insert`` make it, count
+    1); then the weights are normalised. Returns which (particle, observation) found
+    neither the landmark nor a free slot (the caller grows the set and inserts them),
+    the numbers of landmarks updated and created, and the effective sample size.
 
-    poses : (N, 3);  means : (N, C, 2);  covs : (N, C, 2, 2);  labels : (N, C)
-    log_w : (N,);  obs : (Z, 2);  ids : (Z,)  ->  bool (N, Z), float
+    poses : (N, 3);  means : (N, C, 2);  covs : (N, C, 2, 2);  labels, counts : (N, C)
+    log_w : (N,);  obs : (Z, 2);  ids : (Z,)  ->  bool (N, Z), int, int, float
     """
     n, z_count = poses.shape[0], obs.shape[0]
     missing = np.zeros((n, z_count), dtype=np.bool_)
+    updated = created = 0
     log2pi2 = 2.0 * math.log(2.0 * math.pi)
     # Particles that share an ancestor keep a landmark in the same slot: try the
     # slot the previous particle used before searching.
     guess = np.zeros(z_count, dtype=np.int64)
+    # A new landmark's label is written after the particle's last observation: an id
+    # observed twice in a timestep makes two landmarks, as the numpy reference does.
+    new_slots, new_ids = np.empty(z_count, dtype=np.int64), np.empty(z_count, dtype=np.int64)
     for i in range(n):
         px, py, pth = poses[i, 0], poses[i, 1], poses[i, 2]
         quad, dets = 0.0, 1.0  # sum of Mahalanobis terms; product of det S (one log)
+        free, new = -1, 0  # the next free slot, found at the first new landmark
         for j in range(z_count):
             slot = guess[j]
             if slot >= width or labels[i, slot] != ids[j]:
@@ -109,9 +118,31 @@ def update_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
                         slot = c
                         break
             if slot < 0:
-                missing[i, j] = True
+                if free < 0:
+                    free = 0
+                    while free < width and labels[i, free] >= 0:  # slots are a prefix
+                        free += 1
+                if free >= width:
+                    missing[i, j] = True
+                    continue
+                dist, th = obs[j, 0], pth + obs[j, 1]
+                co, si = math.cos(th), math.sin(th)
+                means[i, free, 0], means[i, free, 1] = px + dist * co, py + dist * si
+                # G R G^T, G = (cos, -r sin; sin, r cos) the Jacobian wrt (r, b)
+                g01, g11 = -dist * si, dist * co
+                e00, e01 = co * r00 + g01 * r01, co * r01 + g01 * r11
+                e10, e11 = si * r00 + g11 * r01, si * r01 + g11 * r11
+                covs[i, free, 0, 0] = e00 * co + e01 * g01
+                covs[i, free, 0, 1] = covs[i, free, 1, 0] = e00 * si + e01 * g11
+                covs[i, free, 1, 1] = e10 * si + e11 * g11
+                counts[i, free] = 1
+                new_slots[new], new_ids[new] = free, ids[j]
+                guess[j] = free
+                free += 1
+                new += 1
                 continue
             guess[j] = slot
+            updated += 1
             dx, dy = means[i, slot, 0] - px, means[i, slot, 1] - py
             q = max(dx * dx + dy * dy, 1e-9)
             r = math.sqrt(q)
@@ -155,6 +186,9 @@ def update_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
                 dets = 1.0
             log_w[i] -= 0.5 * log2pi2
         log_w[i] -= 0.5 * (quad + math.log(dets))
+        for k in range(new):
+            labels[i, new_slots[k]] = new_ids[k]
+        created += new
     top = log_w.max()
     total = 0.0
     for i in range(n):
@@ -165,7 +199,25 @@ def update_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
         log_w[i] -= shift
         w = math.exp(log_w[i])
         sq += w * w
-    return missing, 1.0 / sq
+    return missing, updated, created, 1.0 / sq
+
+@njit(cache=True)
+def resample(log_w: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Indices drawn with pointer i at (u_i + i) / N (one u for all: systematic) from
+    the weights exp(log_w), as ``resampling.resample`` draws them.
+
+    log_w : (N,) normalised;  u : (1,) or (N,)  ->  int64 (N,)
+    """
+    n = log_w.shape[0]
+    idx = np.empty(n, dtype=np.int64)
+    j, cdf = 0, math.exp(log_w[0])
+    for i in range(n):
+        pointer = (u[0 if u.shape[0] == 1 else i] + i) / n
+        while j < n - 1 and cdf <= pointer:  # pointers ascend: one walk up the sums
+            j += 1
+            cdf += math.exp(log_w[j])
+        idx[i] = j
+    return idx
 
 @njit(cache=True)
 def candidates(poses: np.ndarray, means: np.ndarray, labels: np.ndarray, width: int,

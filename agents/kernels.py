@@ -23,8 +23,8 @@ AVAILABLE = COMPILED_CHECK  # numba is installed
 
 @cache
 def slam() -> ModuleType:
-    """``agents.filter_kernels``: ``predict``, ``update_known``, ``candidates``,
-    ``gate_unknown``, ``update_unknown``."""
+    """``agents.filter_kernels``: ``predict``, ``update_known``, ``resample``,
+    ``candidates``, ``gate_unknown``, ``update_unknown``."""
     return importlib.import_module("agents.filter_kernels")
 
 
@@ -60,8 +60,9 @@ def warm_up() -> None:
     obs = readonly(np.ones((1, 2)))  # sensor data comes decoded
     f.predict(poses, readonly(np.full(1, 0.1)), readonly(np.zeros((1, 2))),
               np.zeros((n, 1, 2), np.float32), 0.1, 0.1, 1.0, True)
-    f.update_known(poses, means, covs, labels, log_w, c, obs, np.zeros(1, np.int64),
-                   1.0, 0.0, 1.0)
+    f.update_known(poses, means, covs, labels, np.ones((n, c), np.int16), log_w, c, obs,
+                   np.zeros(1, np.int64), 1.0, 0.0, 1.0)
+    f.resample(log_w, np.zeros(1))
     cols, valid = f.candidates(poses, means, labels, c, 100.0)
     slot, _, _, near = f.gate_unknown(poses, means, covs, cols, valid, obs, 1.0, 0.0, 1.0,
                                       9.0, 13.0)

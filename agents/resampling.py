@@ -14,30 +14,23 @@ def effective_sample_size(weights: np.ndarray) -> float:
     return float(1.0 / np.sum(weights * weights))
 
 
-def systematic(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Indices drawn with one uniform offset and N evenly spaced pointers.
+def uniforms(resampler: str, n: int, rng: np.random.Generator) -> np.ndarray:
+    """The uniform draws that place N pointers: one offset that all share (systematic)
+    or one in each of N equal strata (stratified).
+
+    ->  shape (1,) or (N,)
+    """
+    return rng.random(1 if resampler == "systematic" else n)
+
+
+def resample(resampler: str, weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Indices drawn by ``resampler`` ("systematic" or "stratified"): pointer i at
+    (u_i + i) / N with the ``uniforms`` u (numpy: the reference of the kernel).
 
     weights : shape (N,), summing to 1  ->  int array, shape (N,)
     """
     n = weights.shape[0]
-    pointers = (rng.random() + np.arange(n)) / n
-    return _draw(weights, pointers)
-
-
-def stratified(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Indices drawn with one independent uniform in each of N equal strata.
-
-    weights : shape (N,), summing to 1  ->  int array, shape (N,)
-    """
-    n = weights.shape[0]
-    pointers = (rng.random(n) + np.arange(n)) / n
-    return _draw(weights, pointers)
-
-
-def _draw(weights: np.ndarray, pointers: np.ndarray) -> np.ndarray:
+    pointers = (uniforms(resampler, n, rng) + np.arange(n)) / n
     cdf = np.cumsum(weights)
     cdf[-1] = 1.0  # guard against rounding leaving the last pointer past the end
-    return np.searchsorted(cdf, pointers, side="right").clip(0, weights.shape[0] - 1)
-
-
-RESAMPLERS = {"systematic": systematic, "stratified": stratified}
+    return np.searchsorted(cdf, pointers, side="right").clip(0, n - 1)

@@ -7,6 +7,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agents.fastslam import (
     FilterParams,
@@ -23,7 +25,7 @@ from agents.fastslam import (
 )
 from agents.linalg import inv2
 from agents.particles import ParticleSet, find_slots, mint_labels
-from agents.resampling import effective_sample_size, stratified, systematic
+from agents.resampling import effective_sample_size, resample, uniforms
 from cslam.metrics import map_metrics, points_to_world
 from protocol.messages import SensorData
 from tests.factories import agent_config, random_particles, scenario_text
@@ -120,14 +122,33 @@ def test_systematic_and_stratified_resampling() -> None:
     rng = np.random.default_rng(4)
     heavy = np.zeros(20)
     heavy[10] = 1.0
-    for draw in (systematic, stratified):
-        assert (draw(heavy, rng) == 10).all()
+    for resampler in ("systematic", "stratified"):
+        assert (resample(resampler, heavy, rng) == 10).all()
     w = rng.dirichlet(np.ones(20))
-    counts = np.bincount(systematic(w, rng), minlength=20)
+    counts = np.bincount(resample("systematic", w, rng), minlength=20)
     # Systematic resampling keeps each count within one of N w.
     assert (np.abs(counts - 20 * w) < 1 + 1e-9).all()
     assert effective_sample_size(np.full(20, 0.05)) == pytest.approx(20)
     assert effective_sample_size(heavy) == pytest.approx(1)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 300), st.floats(0.01, 30.0), st.integers(0, 2**32),
+       st.sampled_from(["systematic", "stratified"]))
+def test_the_compiled_resampling_draws_the_numpy_reference_indices(
+        n: int, spread: float, seed: int, resampler: str) -> None:
+    """The kernel against ``resample`` on the same draws, for weights from even to one
+    particle holding nearly all."""
+    from agents import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(seed)
+    log_w = rng.normal(0.0, spread, n)
+    log_w -= np.log(np.sum(np.exp(log_w - log_w.max()))) + log_w.max()
+    expected = resample(resampler, np.exp(log_w), np.random.default_rng(seed))
+    u = uniforms(resampler, n, np.random.default_rng(seed))
+    np.testing.assert_array_equal(kernels.slam().resample(log_w, u), expected)
 
 
 def test_resampling_happens_only_below_the_ess_threshold() -> None:
@@ -337,10 +358,14 @@ def test_fastslam2_beats_fastslam1_where_the_sensor_outclasses_the_odometry() ->
     assert two < 0.05 and two < 0.5 * one
 
 
-@pytest.mark.parametrize("model", ["bicycle", "unicycle"])
-def test_compiled_kernels_give_the_numpy_reference_results(model: str) -> None:
+@pytest.mark.parametrize(("model", "capacity"), [("bicycle", 32), ("unicycle", 32),
+                                                 ("bicycle", 3)])
+def test_compiled_kernels_give_the_numpy_reference_results(model: str, capacity: int
+                                                           ) -> None:
     """The compiled known-association timestep (numba) against the numpy functions over a
-    run with new landmarks and resampling: the same up to rounding."""
+    run with new landmarks and resampling: the same up to rounding. With 3 slots to
+    begin with, new landmarks outgrow the set, some in a timestep that has room for
+    others."""
     from agents import kernels
 
     if not kernels.AVAILABLE:
@@ -352,18 +377,43 @@ def test_compiled_kernels_give_the_numpy_reference_results(model: str) -> None:
     compiled = FilterParams.from_config(cfg)
     assert compiled.kernels
     numpy_only = replace(compiled, kernels=False)
-    a, b = ParticleSet.empty(40), ParticleSet.empty(40)
+    a, b = ParticleSet.empty(40, capacity), ParticleSet.empty(40, capacity)
     ra, rb = np.random.default_rng(3), np.random.default_rng(3)
     while (ws := world.step()) is not None:
         m = ws.sensor[1]
-        slam_step(a, m.dts, m.controls, m.obs, m.obs_ids, compiled, ra, 1, m.t)
-        slam_step(b, m.dts, m.controls, m.obs, m.obs_ids, numpy_only, rb, 1, m.t)
+        stats = slam_step(a, m.dts, m.controls, m.obs, m.obs_ids, compiled, ra, 1, m.t)
+        assert stats == slam_step(b, m.dts, m.controls, m.obs, m.obs_ids, numpy_only, rb,
+                                  1, m.t)
         np.testing.assert_array_equal(a.labels, b.labels)
+        np.testing.assert_array_equal(a.counts, b.counts)
         # Rounding differs (a loop against cumulative sums), nothing else.
         np.testing.assert_allclose(a.log_w, b.log_w, atol=1e-6)
         np.testing.assert_allclose(a.poses, b.poses, atol=1e-6)
         np.testing.assert_allclose(a.means, b.means, atol=1e-6)
         np.testing.assert_allclose(a.covs, b.covs, atol=1e-6)
+
+
+def test_an_id_seen_twice_in_a_timestep_makes_two_landmarks_as_in_numpy() -> None:
+    """The compiled known-association update creates both landmarks of a repeated id
+    (it must not update the first with the second), as the numpy reference does."""
+    from agents import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    compiled = FilterParams.from_config(agent_config(association="known"))
+    numpy_only = replace(compiled, kernels=False)
+    obs, ids = np.array([[4.0, 0.2], [4.5, 0.1], [3.0, -0.4]]), np.array([7, 7, 2], np.int32)
+    sets = []
+    for p in (compiled, numpy_only):
+        ps = ParticleSet.empty(5)
+        slam_step(ps, np.zeros(0), np.zeros((0, 2)), obs, ids, p, np.random.default_rng(1),
+                  1, 0)
+        sets.append(ps)
+    a, b = sets
+    np.testing.assert_array_equal(a.labels[:, :4], [[7, 7, 2, -1]] * 5)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_allclose(a.means, b.means, atol=1e-12)
+    np.testing.assert_allclose(a.covs, b.covs, atol=1e-12)
 
 
 def _unknown_association_run(extra: str = "") -> tuple[World, FilterParams, FilterParams]:
