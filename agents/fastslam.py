@@ -548,8 +548,15 @@ def resample_if_needed(ps: ParticleSet, p: FilterParams, rng: np.random.Generato
     w = ps.weights()
     if not force and effective_sample_size(w) >= p.resample_ess * ps.n:
         return False
-    ps.select(resample(p.resampler, w, rng))
+    ps.select(_draw(w, p, rng))
     return True
+
+
+def _draw(weights: np.ndarray, p: FilterParams, rng: np.random.Generator) -> np.ndarray:
+    """The resampling indices: compiled where the kernels run, else numpy's (the same)."""
+    if p.kernels:
+        return kernels.slam().resample(weights, uniforms(p.resampler, weights.shape[0], rng))
+    return resample(p.resampler, weights, rng)
 
 
 def slam_step(ps: ParticleSet, dts: np.ndarray, controls: np.ndarray, obs: np.ndarray,
@@ -588,5 +595,5 @@ def _compiled_known_step(ps: ParticleSet, dts: np.ndarray, controls: np.ndarray,
         ps.insert(new_n, means, covs, ids[new_z], 1)
         created += new_n.size
     if ess < p.resample_ess * ps.n:
-        ps.select(kernels.slam().resample(ps.log_w, uniforms(p.resampler, ps.n, rng)))
+        ps.select(_draw(np.exp(ps.log_w), p, rng))
     return ObserveStats(updated, created, 0)

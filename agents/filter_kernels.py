@@ -202,20 +202,21 @@ def update_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
     return missing, updated, created, 1.0 / sq
 
 @njit(cache=True)
-def resample(log_w: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Indices drawn with pointer i at (u_i + i) / N (one u for all: systematic) from
-    the weights exp(log_w), as ``resampling.resample`` draws them.
+def resample(weights: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Indices drawn with pointer i at (u_i + i) / N (one u for all: systematic), as
+    ``resampling.resample`` draws them: the same sums in the same order, so the same
+    indices.
 
-    log_w : (N,) normalised;  u : (1,) or (N,)  ->  int64 (N,)
+    weights : (N,) summing to 1;  u : (1,) or (N,)  ->  int64 (N,)
     """
-    n = log_w.shape[0]
+    n = weights.shape[0]
     idx = np.empty(n, dtype=np.int64)
-    j, cdf = 0, math.exp(log_w[0])
+    j, cdf = 0, weights[0]
     for i in range(n):
         pointer = (u[0 if u.shape[0] == 1 else i] + i) / n
         while j < n - 1 and cdf <= pointer:  # pointers ascend: one walk up the sums
             j += 1
-            cdf += math.exp(log_w[j])
+            cdf += weights[j]
         idx[i] = j
     return idx
 

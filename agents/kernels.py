@@ -62,7 +62,7 @@ def warm_up() -> None:
               np.zeros((n, 1, 2), np.float32), 0.1, 0.1, 1.0, True)
     f.update_known(poses, means, covs, labels, np.ones((n, c), np.int16), log_w, c, obs,
                    np.zeros(1, np.int64), 1.0, 0.0, 1.0)
-    f.resample(log_w, np.zeros(1))
+    f.resample(np.full(n, 1.0 / n), np.zeros(1))
     cols, valid = f.candidates(poses, means, labels, c, 100.0)
     slot, _, _, near = f.gate_unknown(poses, means, covs, cols, valid, obs, 1.0, 0.0, 1.0,
                                       9.0, 13.0)

@@ -137,8 +137,8 @@ def test_systematic_and_stratified_resampling() -> None:
        st.sampled_from(["systematic", "stratified"]))
 def test_the_compiled_resampling_draws_the_numpy_reference_indices(
         n: int, spread: float, seed: int, resampler: str) -> None:
-    """The kernel against ``resample`` on the same draws, for weights from even to one
-    particle holding nearly all."""
+    """The kernel against ``resample`` on the same draws and weights, for weights from
+    even to one particle holding nearly all."""
     from agents import kernels
 
     if not kernels.AVAILABLE:
@@ -146,9 +146,10 @@ def test_the_compiled_resampling_draws_the_numpy_reference_indices(
     rng = np.random.default_rng(seed)
     log_w = rng.normal(0.0, spread, n)
     log_w -= np.log(np.sum(np.exp(log_w - log_w.max()))) + log_w.max()
-    expected = resample(resampler, np.exp(log_w), np.random.default_rng(seed))
+    w = np.exp(log_w)
+    expected = resample(resampler, w, np.random.default_rng(seed))
     u = uniforms(resampler, n, np.random.default_rng(seed))
-    np.testing.assert_array_equal(kernels.slam().resample(log_w, u), expected)
+    np.testing.assert_array_equal(kernels.slam().resample(w, u), expected)
 
 
 def test_resampling_happens_only_below_the_ess_threshold() -> None:
