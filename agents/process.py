@@ -404,7 +404,7 @@ class AgentProcess:
 def serve(robot: int, run: str, config: zenoh.Config, deadline_s: float,
           join_timeout_s: float) -> None:
     """Run robot ``robot``'s agent in run ``run`` until the world leaves."""
-    with Bus.open(config, run) as bus:
+    with Bus.open(config, run, drop=True) as bus:  # a cut link must not stop it
         agent_config = fetch_config(bus, robot, join_timeout_s)
         log.info("robot %d: configured (%s, %d particles)", robot, agent_config.method,
                  agent_config.particles)

@@ -6,10 +6,16 @@ code behind a process (agent, world, recorder) runs in one thread and sees event
 a time, in arrival order. The callbacks run directly on Zenoh's receiving thread
 (``indirect=False``), so that what one peer published, on any of its keys, is queued
 in the order it was sent (Python callback threads would reorder messages of different
-subscriptions). Every publication is reliable and blocks under congestion rather than
-drop (lock-step runs must lose nothing). Zenoh may still drop a message carried in shared
-memory (a buffer it judges dead, under CPU starvation, or whose sender has exited), so
-whoever waits for a message asks its sender again (``History``, ``query``).
+subscriptions). Every publication is reliable. The world's and the recorder's block under
+congestion rather than drop. An agent's are dropped when a link's queue stays full
+(Zenoh's ``transport/link/tx/queue/congestion_control/drop`` waits: 1 ms, 50 ms for a
+message in fragments), and so are every process's queries: a link cut while its peer
+still looks alive keeps its queue full until Zenoh gives the link up, and a put or query
+that blocked on it would stop the process from serving its other neighbours meanwhile
+(without shared memory, between hosts, a cut link stalled every agent for the whole
+cut). Zenoh may also drop a message carried in shared memory (a buffer it judges dead,
+under CPU starvation, or whose sender has exited). So whoever waits for a message asks
+its sender again (``History``, ``query``), and lock-step runs lose nothing.
 
 Zenoh's threads are not Python's: for each callback, the binding (pyo3) makes a Python
 thread state and deletes it after, and with it the frame stack it maps, so every
@@ -187,17 +193,21 @@ def signals_as_flag() -> Iterator[Callable[[], bool]]:
 class Bus:
     """A run's view of a Zenoh session; a context manager that closes it."""
 
-    def __init__(self, session: zenoh.Session, run: str) -> None:
+    def __init__(self, session: zenoh.Session, run: str, drop: bool = False) -> None:
         self.session = session
         self.run = run
+        # What a put does while a link's queue is full (see the module docstring).
+        self._congestion = zenoh.CongestionControl.DROP if drop else \
+            zenoh.CongestionControl.BLOCK
         self._events: queue.SimpleQueue[BusEvent] = queue.SimpleQueue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._entities: list[Any] = []
 
     @classmethod
-    def open(cls, config: zenoh.Config, run: str) -> Bus:
-        """Open a session (``SessionError`` if it cannot be) for run ``run``."""
-        return cls(open_session(config), run)
+    def open(cls, config: zenoh.Config, run: str, drop: bool = False) -> Bus:
+        """Open a session (``SessionError`` if it cannot be) for run ``run``; ``drop``:
+        its puts drop rather than block under congestion."""
+        return cls(open_session(config), run, drop)
 
     def __enter__(self) -> Self:
         return self
@@ -289,7 +299,8 @@ class Bus:
 
         self.session.get(zenoh.Selector(key, zenoh.Parameters(parameters)),
                          _direct(on_reply), timeout=timeout_s,
-                         consolidation=zenoh.ConsolidationMode.NONE)  # every reply
+                         consolidation=zenoh.ConsolidationMode.NONE,  # every reply
+                         congestion_control=zenoh.CongestionControl.DROP)  # asked again
 
     def fetch(self, key: str, timeout_s: float, payload: bytes | None = None) -> bytes:
         """The first reply to a query of ``key`` (with ``payload``, if any), waiting at
@@ -329,11 +340,12 @@ class Bus:
         self._entities.append(self.session.declare_queryable(key, _direct(on_query)))
 
     def put(self, key: str, payload: bytes) -> None:
-        """Publish ``payload`` on ``key`` (reliably, blocking under congestion)."""
+        """Publish ``payload`` on ``key`` (reliably; blocking or dropping under
+        congestion, as the bus was opened)."""
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._publishers[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK)
+                key, congestion_control=self._congestion)
         try:
             pub.put(payload)
         except zenoh.ZError as err:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from cslam.launcher import free_port
 from cslam.sim import simulate
@@ -166,3 +167,14 @@ def test_with_no_run_to_talk_to_a_command_fails_with_one_line(
     assert done.returncode == 2
     assert done.stderr == (f"cslam: error: cannot connect to {nobody}: no answer within 1 s "
                            "(is the world running and listening there?)\n")
+
+
+@pytest.mark.parametrize("drop", [False, True])
+def test_a_bus_opened_to_drop_publishes_without_blocking_on_a_full_link(drop: bool) -> None:
+    # An agent's (drop): a put stuck on a cut link would stop it serving the others.
+    config = build_config([], [f"tcp/127.0.0.1:{free_port()}"])
+    with Bus.open(config, "probe", drop=drop) as bus:
+        bus.put("cslam/probe/x", b"x")
+        (publisher,) = bus._publishers.values()
+        assert publisher.congestion_control == (
+            zenoh.CongestionControl.DROP if drop else zenoh.CongestionControl.BLOCK)
