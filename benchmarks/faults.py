@@ -13,6 +13,9 @@ timestamps every report as it arrives. The faults, each in a run of its own:
   recorder restart    the recorder killed, started again 2 s later with --resume
   veth link down 10 s four robots in network namespaces, robot 1's links to the
                       other agents down for 10 s
+  ... between hosts   the same without Zenoh's shared memory, as between hosts (a
+                      cut link's queue fills, as it does not when the sets travel
+                      in shared memory)
   10,000 fuzzed msgs  spoiled messages (tests/fuzz.py) on the robots' sensor,
                       consensus and report keys while the run goes on
 
@@ -321,13 +324,14 @@ def fuzz(run: Run, clean: Path, messages: int, duration_s: float) -> Outcome:
                    "robot's neighbours; one on a key no one listens to is never delivered)")
 
 
-def veth_down(steps: int, deadline_s: float, down_s: float) -> Outcome:
+def veth_down(steps: int, deadline_s: float, down_s: float,
+              between_hosts: bool = False) -> Outcome:
     """Four robots side by side (tests/live_support.write_row), linked to and detecting
     each other throughout, each in a namespace of its own, in real time (10 timesteps a
     second: in lock-step, alone, they would finish the run inside the cut); robot 1's
     links to the other three agents down for ``down_s`` from timestep 60 (its link to
-    the world stays up)."""
-    name = f"veth link down {down_s:g} s"
+    the world stays up). ``between_hosts``: without shared memory."""
+    name = f"veth link down {down_s:g} s" + (" between hosts" if between_hosts else "")
     reason = netns.unavailable()
     if reason is not None:
         return Outcome(name, "-", "-", "-", f"skipped: {reason}")
@@ -336,7 +340,8 @@ def veth_down(steps: int, deadline_s: float, down_s: float) -> Outcome:
             Processes() as procs, netns.mesh(robots) as net:
         tmp_path = Path(tmp)
         config = tmp_path / "zenoh.json5"
-        config.write_text(netns.ZENOH_CONFIG)
+        config.write_text(netns.ZENOH_CONFIG_BETWEEN_HOSTS if between_hosts
+                          else netns.ZENOH_CONFIG)
         run, out, seen = new_run_id(), tmp_path / "out", tmp_path / "seen.txt"
         scenario = write_row(tmp_path / "row.toml", len(robots), steps=steps)
         started, world = netns.start_in_namespaces(procs, net, run, scenario, out, config,
@@ -411,7 +416,7 @@ def main() -> None:
                         help="the consensus deadline of every process (s)")
     parser.add_argument("--keep", type=Path, help="copy each run's results folder there")
     parser.add_argument("--only", help="comma-separated faults to run (baseline always): "
-                        "sigkill,sigstop,world,recorder,veth,fuzz")
+                        "sigkill,sigstop,world,recorder,veth,hosts,fuzz")
     parser.add_argument("--observe", nargs=2, metavar=("RUN", "OUT"), help=argparse.SUPPRESS)
     parser.add_argument("--connect", action="append", default=[], help=argparse.SUPPRESS)
     parser.add_argument("--listen", action="append", default=[], help=argparse.SUPPRESS)
@@ -442,6 +447,7 @@ def main() -> None:
             ("world", lambda: with_run(steps, deadline, world_kill)),
             ("recorder", lambda: with_run(steps, deadline, recorder_restart)),
             ("veth", lambda: veth_down(steps, deadline, 10.0)),
+            ("hosts", lambda: veth_down(steps, deadline, 10.0, between_hosts=True)),
             ("fuzz", lambda: with_run(steps, deadline, lambda run: fuzz(
                 run, clean, FUZZ_MESSAGES, 0.8 * timing["wall"])))]
         for name, go in faults:

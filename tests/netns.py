@@ -155,15 +155,17 @@ def start_in_namespaces(procs: Processes, net: Network, run: str, scenario: Path
 
 
 # A short link lease, so that a peer behind a cut link is known to be gone within 1 s;
-# connect endpoints tried again and again (they may not listen yet, or the link to
-# them may be down): Zenoh then links up again as soon as it can; and no shared memory,
-# as between hosts (namespaces of one machine share it, and a consensus set in shared
-# memory is a few bytes on the link: a cut would not fill the link's queue as it does
-# between hosts).
+# and connect endpoints tried again and again (they may not listen yet, or the link to
+# them may be down): Zenoh then links up again as soon as it can.
 ZENOH_CONFIG = """{
-  transport: { link: { tx: { lease: 1000, keep_alive: 4 } },
-               shared_memory: { enabled: false } },
+  transport: { link: { tx: { lease: 1000, keep_alive: 4 } } },
   connect: { exit_on_failure: false, timeout_ms: 30000,
              retry: { period_init_ms: 250, period_max_ms: 500, period_increase_factor: 2 } },
 }
 """
+# The same without shared memory, as between hosts: namespaces of one machine share it,
+# and a consensus set in shared memory is a few bytes on the link, so a cut does not
+# fill the link's queue as it does between hosts.
+ZENOH_CONFIG_BETWEEN_HOSTS = ZENOH_CONFIG.replace(
+    "keep_alive: 4 } } },", "keep_alive: 4 } }, shared_memory: { enabled: false } },")
+assert "shared_memory" in ZENOH_CONFIG_BETWEEN_HOSTS  # the replacement above took

@@ -383,3 +383,18 @@ def test_an_agent_at_the_end_waits_for_the_recorder_to_leave(
     started = time.monotonic()
     shell._linger()
     assert low <= time.monotonic() - started < high
+
+
+def test_an_agent_opens_its_bus_to_drop_rather_than_block(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # Blocking on a cut link's full queue stopped every agent for the whole cut.
+    opened: list[bool] = []
+
+    def open_bus(config: object, run: str, drop: bool = False) -> None:
+        opened.append(drop)
+        raise SessionError("stop here")
+
+    monkeypatch.setattr(process.Bus, "open", open_bus)
+    with pytest.raises(SessionError, match="stop here"):
+        process.serve(1, "r", build_config([], []), deadline_s=1.0, join_timeout_s=1.0)
+    assert opened == [True]
