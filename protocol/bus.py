@@ -288,14 +288,16 @@ class Bus:
               timeout_s: float = 10.0) -> None:
         """Ask the queryables of ``key``; their replies arrive as ``Incoming(channel,
         ...)``, all of them and in order (no consolidation: a queryable may send several
-        payloads on one key), error replies are logged."""
+        payloads on one key), error replies are logged (a timeout only at info level:
+        the query may have been dropped, and whoever asked asks again)."""
         on_sample = self._incoming(channel)
 
         def on_reply(reply: zenoh.Reply) -> None:
             if reply.ok is not None:
                 on_sample(reply.ok)
-            elif reply.err is not None:
-                log.warning("query %s: %s", key, reply.err.payload.to_string())
+            elif reply.err is not None:  # a timeout is routine: a dropped query is asked again
+                text = reply.err.payload.to_string()
+                (log.info if text == "Timeout" else log.warning)("query %s: %s", key, text)
 
         self.session.get(zenoh.Selector(key, zenoh.Parameters(parameters)),
                          _direct(on_reply), timeout=timeout_s,
