@@ -1,5 +1,6 @@
 """The pure pieces of the runtime: keys, Zenoh configuration, header peeking, byte
-accounting, the inbox's delivery rules and the sensor-data gate (no network)."""
+accounting, the inbox's delivery rules, the sensor-data gate and the order of the
+world's puts (no network)."""
 
 from __future__ import annotations
 
@@ -27,6 +28,8 @@ from protocol.accounting import ANY, COLUMNS, Ledger, traffic_table
 from protocol.bus import Presence
 from protocol.keys import (
     RECORDER,
+    SENSE,
+    TRUTH,
     agent_key,
     alive_key,
     check_run,
@@ -43,6 +46,9 @@ from tests.factories import (
     sensor_data,
 )
 from tests.runtime_support import ScriptBus
+from world.process import Stepping, WorldProcess
+from world.scenario import load_scenario
+from world.simulation import World
 
 # --- keys ------------------------------------------------------------------------------
 
@@ -398,3 +404,34 @@ def test_an_agent_opens_its_bus_to_drop_rather_than_block(
     with pytest.raises(SessionError, match="stop here"):
         process.serve(1, "r", build_config([], []), deadline_s=1.0, join_timeout_s=1.0)
     assert opened == [True]
+
+
+# --- the world's publication ------------------------------------------------------------
+
+
+class _PutLog(ScriptBus):
+    def __init__(self, run: str) -> None:
+        super().__init__(run, [])
+        self.puts: list[tuple[str, bytes]] = []
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.puts.append((key, payload))
+
+
+def test_the_world_puts_each_robots_sensor_data_before_the_ground_truth() -> None:
+    """The agents wait for their sensor data, the recorder does not wait for the truth:
+    in a lock-step run these puts are on the critical path, and come first."""
+    world = World(load_scenario("paper"), "order")
+    shell = WorldProcess(world, Stepping(realtime=False, rate=1.0, deadline_s=1.0,
+                                         join_timeout_s=1.0, expect_recorder=False))
+    shell.bus = bus = _PutLog("order")  # type: ignore[assignment]
+    ahead = shell._compute()
+    assert ahead is not None and not bus.puts  # computed and encoded, not yet published
+    shell._publish(ahead)
+    keys = [key for key, _ in bus.puts]
+    robots = world.robot_ids
+    assert keys == [robot_world_key("order", k, SENSE) for k in robots] + [
+        world_key("order", TRUTH)]
+    sensed = [decode(payload) for _, payload in bus.puts[:-1]]
+    assert [(m.robot, m.t) for m in sensed] == [(k, 0) for k in robots]
+    assert decode(bus.puts[-1][1]).t == 0

@@ -1,7 +1,9 @@
 """`cslam world`: the world as a process, the thin shell around ``World``.
 
-It owns the scenario and the clock. Per timestep it publishes the ground truth (for the
-recorder) and, to each robot's own key, only that robot's sensor data. It answers
+It owns the scenario and the clock. Per timestep it publishes, to each robot's own key,
+only that robot's sensor data, then the ground truth (for the recorder); each timestep
+is computed and encoded while the agents work on the one before, so that publishing it
+is only the puts. It answers
 queries for each robot's ``AgentConfig`` (late agents fetch it), for the run's
 ``WorldInfo`` and for the ground truth published so far (a recorder started again).
 Before timestep 0 it waits for every robot's agent (and, if asked, a recorder) to be
@@ -111,6 +113,16 @@ def _done(msg: Control) -> str:
     return f"{what} {cut} " + (f"for {msg.duration:g} s" if msg.duration else "until restored")
 
 
+@dataclass(frozen=True, slots=True)
+class Outgoing:
+    """A timestep as it is published: encoded when it is computed (while the agents
+    work on the one before), so that publishing it is only the puts."""
+
+    step: WorldStep
+    truth: bytes
+    senses: dict[int, bytes]
+
+
 class WorldProcess:
     """Runs ``world`` on a bus; ``run(bus)`` returns when the run is over. Building it
     checks every robot's configuration (``ScenarioError``), before any network."""
@@ -162,25 +174,29 @@ class WorldProcess:
         of a lock-step run."""
         period = self.world.scenario.sensor.period / self.stepping.rate
         start = time.monotonic()
-        ws = self._compute()
-        while ws is not None:
+        out = self._compute()
+        while out is not None:
+            ws = out.step
             if self.stepping.realtime:
                 self._pump_until(start + ws.t * period)
-            self._publish(ws)
+            self._publish(out)
             ahead = None if ws.final else self._compute()
             if not self.stepping.realtime or ws.final:
                 self._await_reports(ws.t)
             if not self.alive:
                 log.warning("every agent has left; the run ends at timestep %d", ws.t)
                 break
-            ws = ahead
+            out = ahead
 
-    def _compute(self) -> WorldStep | None:
-        """The next timestep; a drop asked for from now on applies to the one after."""
+    def _compute(self) -> Outgoing | None:
+        """The next timestep, encoded; a drop asked for from now on applies to the one
+        after."""
         ws = self.world.step()
-        if ws is not None:
-            self._next_t, self._over = ws.t + 1, ws.final
-        return ws
+        if ws is None:
+            return None
+        self._next_t, self._over = ws.t + 1, ws.final
+        return Outgoing(ws, encode(ws.truth),
+                        {k: encode(sense) for k, sense in ws.sensor.items()})
 
     # --- set-up -------------------------------------------------------------------------
 
@@ -235,21 +251,19 @@ class WorldProcess:
 
     # --- stepping -----------------------------------------------------------------------
 
-    def _publish(self, ws: WorldStep) -> None:
-        run = self.run_id
+    def _publish(self, out: Outgoing) -> None:
+        run, ws = self.run_id, out.step
         self._clock = (ws.t, ws.time)
         for kind, cut in drop_changes(self._cut, ws.cut):  # the cause before the effects
             log.info("timestep %d: %s %s", ws.t, kind, _link_name(cut))
             self._event(kind, robots=list(cut))
         self._cut = ws.cut
-        payload = encode(ws.truth)
-        self.bus.put(world_key(run, TRUTH), payload)
-        self.truths.add(ws.t, payload)
-        self.ledger.sent([ANY], "truth", len(payload))
-        for k, sense in ws.sensor.items():
-            payload = encode(sense)
+        for k, payload in out.senses.items():  # the agents wait for these, first
             self.bus.put(robot_world_key(run, k, SENSE), payload)
             self.ledger.sent([k], "sense", len(payload))
+        self.bus.put(world_key(run, TRUTH), out.truth)
+        self.truths.add(ws.t, out.truth)
+        self.ledger.sent([ANY], "truth", len(out.truth))
 
     def _await_reports(self, t: int) -> None:
         """Wait for the reports of timestep t, at most the step deadline: from the
