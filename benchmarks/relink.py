@@ -1,6 +1,6 @@
 """Zenoh alone across a real link cut: how soon peers hear each other again.
 
-    python benchmarks/relink.py [--robots 4] [--cut 4] [--runs 3] [--rx-threads 16]
+    python benchmarks/relink.py [--robots 4] [--cut 4] [--runs 3] [--rx-threads 16] [--hub]
 
 No cslam process takes part: each peer is a bare Zenoh session in a network namespace
 of its own, linked to every other by veth (``tests/netns.py``), with that file's
@@ -9,7 +9,8 @@ of its own, linked to every other by veth (``tests/netns.py``), with that file's
 second on its own key, which every other subscribes to with a callback (as cslam's
 processes do). Robot 1's links go down for ``--cut`` seconds and come back. For each
 run the table gives, per sender and receiver, how long after the links came back the
-first payload published after that arrived, or "never" within the run.
+first payload published after that arrived, or "never" within the run. ``--hub`` adds
+a peer linked to every robot by links that stay up, as the world of the netns test.
 
 ``--rx-threads`` sets Zenoh's receive threads (``ZENOH_RUNTIME``); 0 leaves Zenoh's
 default (2). cslam's processes run ``protocol.session.RX_THREADS`` (16): with two, a
@@ -75,10 +76,12 @@ def peer(me: int, robots: int, listen: list[str], connect: list[str], until: flo
     os._exit(0)  # closing a session whose links were cut can take the linger's 10 s
 
 
-def one_run(robots: int, cut_s: float, rx_threads: int, tmp: Path
+def one_run(robots: int, cut_s: float, rx_threads: int, hub: bool, tmp: Path
             ) -> dict[tuple[int, int], float | None]:
     """(sender, receiver) -> seconds from the links' return to the first payload sent
-    after it, or None if none came, for every pair with robot 1 in it."""
+    after it, or None if none came, for every pair with robot 1 in it. ``hub``: one more
+    peer, in namespace ``w``, linked to every robot by a link that stays up (as the
+    world of the netns test); it publishes on a key no one subscribes to."""
     from cslam.launcher import free_port
 
     ids = list(range(1, robots + 1))
@@ -88,21 +91,30 @@ def one_run(robots: int, cut_s: float, rx_threads: int, tmp: Path
     if rx_threads:
         env[ZENOH_RUNTIME_ENV] = f"(rx: (worker_threads: {rx_threads}))"
     until = time.time() + SETTLE_S + cut_s + AFTER_S
-    with netns.Network(names, [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
-                       ) as net:
+    links = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    with netns.Network(["w", *names] if hub else names,
+                       links + [("w", a) for a in names] if hub else links) as net:
         port = {k: free_port() for k in ids}
+        hub_port = free_port()
+        specs = {}
+        if hub:
+            specs["w"] = {"me": 0, "robots": 0, "until": until, "log": str(tmp / "w.json"),
+                          "listen": [f"tcp/{net.address('w', a)}:{hub_port}" for a in names],
+                          "connect": []}
+        for k in ids:
+            me = f"a{k}"
+            specs[me] = {"me": k, "robots": robots, "until": until,
+                         "log": str(tmp / f"{k}.json"),
+                         "listen": [f"tcp/{net.address(me, f'a{j}')}:{port[k]}"
+                                    for j in ids if j != k],
+                         "connect": [f"tcp/{net.address(f'a{j}', me)}:{port[j]}"
+                                     for j in ids if j != k]
+                         + ([f"tcp/{net.address('w', me)}:{hub_port}"] if hub else [])}
         procs = []
         try:
-            for k in ids:
-                me = f"a{k}"
-                spec = {"me": k, "robots": robots, "until": until,
-                        "log": str(tmp / f"{k}.json"),
-                        "listen": [f"tcp/{net.address(me, f'a{j}')}:{port[k]}"
-                                   for j in ids if j != k],
-                        "connect": [f"tcp/{net.address(f'a{j}', me)}:{port[j]}"
-                                    for j in ids if j != k]}
+            for name, spec in specs.items():
                 procs.append(subprocess.Popen(
-                    [*net.exec_prefix(me), sys.executable, __file__, "--peer",
+                    [*net.exec_prefix(name), sys.executable, __file__, "--peer",
                      json.dumps(spec)], env=env))
             time.sleep(SETTLE_S)
             net.cut_for("a1", names[1:], cut_s)
@@ -132,6 +144,9 @@ def main() -> None:
     parser.add_argument("--rx-threads", type=int, default=RX_THREADS,
                         help=f"Zenoh's receive threads (default {RX_THREADS}, as cslam's "
                              "processes; 0: Zenoh's default)")
+    parser.add_argument("--hub", action="store_true",
+                        help="one more peer linked to every robot by links that stay up, "
+                             "as the world of tests/test_netns.py")
     parser.add_argument("--peer", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.peer:
@@ -144,13 +159,14 @@ def main() -> None:
     if args.robots < 2 or args.runs < 1 or args.cut <= 0:
         sys.exit("relink: needs --robots >= 2, --runs >= 1 and --cut > 0")
     threads = args.rx_threads or "Zenoh's default"
-    print(f"{args.robots} peers, robot 1 cut off for {args.cut:g} s, receive threads: "
+    hub = ", and a hub linked to all" if args.hub else ""
+    print(f"{args.robots} peers{hub}, robot 1 cut off for {args.cut:g} s, receive threads: "
           f"{threads}; seconds from the links' return to the first new payload "
           "(sender->receiver)", flush=True)
     worst = []
     for run in range(1, args.runs + 1):
         with tempfile.TemporaryDirectory(prefix="cslam-relink-") as tmp:
-            times = one_run(args.robots, args.cut, args.rx_threads, Path(tmp))
+            times = one_run(args.robots, args.cut, args.rx_threads, args.hub, Path(tmp))
         cells = [f"{j}->{k} {'never' if t is None else f'{t:.2f}'}"
                  for (j, k), t in sorted(times.items())]
         worst.append(None if None in times.values() else max(times.values()))
