@@ -35,7 +35,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from protocol.session import RX_THREADS, ZENOH_RUNTIME_ENV  # noqa: E402
+from protocol.session import RX_THREADS, ZENOH_RUNTIME_ENV, build_config  # noqa: E402
 from tests import netns  # noqa: E402
 
 PAYLOAD_BYTES = 150_000  # about a consensus set of the paper scenario
@@ -44,18 +44,15 @@ SETTLE_S = 5.0  # linked up and publishing before the cut
 AFTER_S = 8.0  # watched after the links are back
 
 
-def peer(me: int, robots: int, listen: list[str], connect: list[str], until: float,
-         log: Path) -> None:
+def peer(me: int, robots: int, listen: list[str], connect: list[str], config: Path,
+         until: float, log: Path) -> None:
     """Publish on ``relink/<me>`` and record (arrival, sender, sent) of every payload of
-    the others until the wall clock passes ``until``; then write them to ``log``."""
+    the others until the wall clock passes ``until``; then write them to ``log``. The
+    session is configured as cslam's are (``build_config``), but opened directly: the
+    receive threads are what the parent put in the environment."""
     import zenoh
 
-    config = zenoh.Config.from_json5(netns.ZENOH_CONFIG)
-    config.insert_json5("mode", '"peer"')
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("listen/endpoints", json.dumps(listen))
-    config.insert_json5("connect/endpoints", json.dumps(connect))
-    session = zenoh.open(config)
+    session = zenoh.open(build_config(connect, listen, config))
     got: list[tuple[float, int, float]] = []
 
     def on_sample(sample: zenoh.Sample) -> None:
@@ -91,6 +88,8 @@ def one_run(robots: int, cut_s: float, rx_threads: int, hub: bool, tmp: Path
     if rx_threads:
         env[ZENOH_RUNTIME_ENV] = f"(rx: (worker_threads: {rx_threads}))"
     until = time.time() + SETTLE_S + cut_s + AFTER_S
+    config = tmp / "zenoh.json5"
+    config.write_text(netns.ZENOH_CONFIG)
     links = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
     with netns.Network(["w", *names] if hub else names,
                        links + [("w", a) for a in names] if hub else links) as net:
@@ -98,12 +97,13 @@ def one_run(robots: int, cut_s: float, rx_threads: int, hub: bool, tmp: Path
         hub_port = free_port()
         specs = {}
         if hub:
-            specs["w"] = {"me": 0, "robots": 0, "until": until, "log": str(tmp / "w.json"),
+            specs["w"] = {"me": 0, "robots": 0, "config": str(config), "until": until,
+                          "log": str(tmp / "w.json"),
                           "listen": [f"tcp/{net.address('w', a)}:{hub_port}" for a in names],
                           "connect": []}
         for k in ids:
             me = f"a{k}"
-            specs[me] = {"me": k, "robots": robots, "until": until,
+            specs[me] = {"me": k, "robots": robots, "config": str(config), "until": until,
                          "log": str(tmp / f"{k}.json"),
                          "listen": [f"tcp/{net.address(me, f'a{j}')}:{port[k]}"
                                     for j in ids if j != k],
@@ -151,7 +151,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.peer:
         s = json.loads(args.peer)
-        peer(s["me"], s["robots"], s["listen"], s["connect"], s["until"], Path(s["log"]))
+        peer(s["me"], s["robots"], s["listen"], s["connect"], Path(s["config"]), s["until"],
+             Path(s["log"]))
         return
     reason = netns.unavailable()
     if reason is not None:
