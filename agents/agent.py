@@ -10,7 +10,9 @@ Per timestep: single-robot FastSLAM on the robot's own data; then, with radio
 neighbours and a multi-robot method, consensus iterations: publish the particle set,
 wait (up to a deadline) for every neighbour's set of the same (timestep, iteration),
 and apply them all at once in a fixed order (descending signal strength, then id). A
-neighbour that misses a deadline is not waited for again in that timestep.
+neighbour that misses a deadline, or has finished the timestep without us (its report
+came first), is not waited for again in that timestep. An agent behind the world (newer
+sensor data has come: real-time mode) ends the consensus with the iteration at hand.
 """
 
 from __future__ import annotations
@@ -110,7 +112,31 @@ class PeerJoined:
     robot: int
 
 
-Event = Received | Deadline | PeerLeft | PeerJoined
+@dataclass(frozen=True, slots=True)
+class PeerFinished:
+    """Robot ``robot`` has finished timestep ``t`` (its report of t came, after every
+    message it sent of t): whatever it sent of t, and of any timestep before, is in, so
+    it is not waited for there. The networked shell says so when the agent still waits
+    for it, once it has handed over every message it holds: a neighbour that is ahead
+    (in real-time mode) costs no deadline."""
+
+    robot: int
+    t: int
+
+
+@dataclass(frozen=True, slots=True)
+class NewerData:
+    """The world has published this robot's sensor data of timestep ``t`` (the shell
+    still holds it). Working on an earlier timestep, the agent is behind the world (in
+    real-time mode): it ends that timestep's consensus with the iteration at hand, so
+    that it catches up instead of falling further behind. In lock-step the world
+    publishes t only once every agent has finished t - 1 (or its step deadline has
+    passed), so this does not cut a consensus short there."""
+
+    t: int
+
+
+Event = Received | Deadline | PeerLeft | PeerJoined | PeerFinished | NewerData
 
 
 @dataclass(frozen=True, slots=True)
@@ -173,9 +199,9 @@ class Step:
     pose_fused: set[int] = field(default_factory=set)
     detected: set[int] = field(default_factory=set)  # peers whose detections were used
     # Peers that missed a deadline of this timestep (hung, or cut off while their token
-    # is still seen): their messages are used if they come, but not waited for again
-    # until the next timestep, so that a silent peer costs one deadline, not one per
-    # iteration.
+    # is still seen), or that finished it without us (``PeerFinished``): their messages
+    # are used if they come, but not waited for again until the next timestep, so that
+    # a silent peer costs one deadline, not one per iteration.
     missed: set[int] = field(default_factory=set)
 
 
@@ -215,6 +241,7 @@ class Agent:
         self._clock = clock
         self._queue: deque[SensorData] = deque()
         self._last_t = -1  # newest timestep queued
+        self._newest = -1  # newest timestep the world has published, as far as we know
         self._finished_t = -1  # newest timestep done
         self._step: Step | None = None
         self._inbox: dict[tuple[int, int, int], ConsensusMsg] = {}  # (t, sender, it)
@@ -242,6 +269,12 @@ class Agent:
         """The consensus iteration whose messages the agent waits for (0 when idle)."""
         return self._step.iteration if self.phase is Phase.ITERATING and self._step else 0
 
+    @property
+    def waiting_for(self) -> list[int]:
+        """The neighbours whose message of the current iteration is still to come."""
+        step = self._step
+        return self._expected(step) if self.phase is Phase.ITERATING and step else []
+
     # --- events -------------------------------------------------------------------------
 
     def handle(self, event: Event, now: float) -> list[Send]:
@@ -262,6 +295,13 @@ class Agent:
             if event.robot in self.left:
                 self.left.discard(event.robot)
                 self._codec.forget(event.robot)  # what it held of ours died with it
+        elif isinstance(event, NewerData):
+            self._newest = max(self._newest, event.t)
+        elif isinstance(event, PeerFinished):
+            step = self._step
+            if self.phase is Phase.ITERATING and step and step.sense.t <= event.t:
+                step.missed.add(event.robot)  # nothing more of it will come this timestep
+                self._advance(now, out)
         else:
             self._advance(now, out, force=True)
         self._compute_s += self._clock() - self._mark
@@ -443,6 +483,8 @@ class Agent:
         step.updates = step.iteration
         step.last_change = change if np.isfinite(change) else -1.0
         if step.iteration >= self._iterations:
+            return True
+        if max(self._last_t, self._newest) > step.sense.t:  # behind the world: catch up
             return True
         tol = self.config.tolerance
         return bool(msgs) and change <= tol and all(0.0 <= m.change <= tol for m in msgs)

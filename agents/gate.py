@@ -51,6 +51,10 @@ class SenseGate:
         """The robots of ``robots`` still in ``present`` that have not reported t."""
         return sorted(k for k in robots if k in present and self._reported.get(k, -1) < t)
 
+    def reported_since(self, t: int, robots: Iterable[int]) -> list[int]:
+        """The robots of ``robots`` that have reported timestep ``t`` or a later one."""
+        return [k for k in robots if self._reported.get(k, -1) >= t]
+
     def deadline(self) -> float | None:
         """When the first payload waiting goes through regardless, or None."""
         return self._pending[0][0] + self.wait_s if self._pending else None

@@ -36,6 +36,9 @@ it died), the agent waits for the reports of its last neighbours (at most the
 deadline: their last messages may still be on the way), publishes its traffic and
 leaves, after a run that ended (not a world that died), once every recorder has (at
 most ``LINGER_S``): a recorder may still ask for a report that was lost on the way.
+A neighbour that has reported the timestep the agent works on is not waited for there
+(``PeerFinished``: its report came after all its messages of it), and sensor data of a
+later timestep tell the agent it is behind the world (``NewerData``, real-time mode).
 A neighbour whose token vanishes is not waited for (``PeerLeft``); when it comes back
 (the robot's agent was started again), it is a fresh robot in a frame of its own
 (``PeerJoined``), waited for again, that merges back by the frame agreement.
@@ -57,6 +60,8 @@ from agents.agent import (
     Agent,
     Deadline,
     Event,
+    NewerData,
+    PeerFinished,
     PeerJoined,
     PeerLeft,
     Received,
@@ -245,6 +250,7 @@ class AgentProcess:
                     self.rejections.append(f"{sender}: report: {err}")
                 return
             self.gate.reported(sender, rep.t)
+            self._deliver_ready()  # the agent may be waiting for it at a timestep it is past
             return
         try:
             env = Envelope.of(sender, ev.payload)
@@ -271,6 +277,8 @@ class AgentProcess:
             self.inbox.on_sense(msg.t, msg.nbr_ids.tolist())
             self._sync_subscriptions()
         self.gate.add(t, payload, time.monotonic())
+        if t is not None:
+            self._handle(NewerData(t))
 
     def _release_senses(self) -> None:
         """Hand the agent the sensor data the gate lets through."""
@@ -309,10 +317,24 @@ class AgentProcess:
         self._deliver_ready()
 
     def _deliver_ready(self) -> None:
-        while (env := self.inbox.pop_ready(self.agent)) is not None:
-            self.ledger.received(env.sender, env.kind, len(env.payload))
-            self._emit(self.agent.handle(Received(CONSENSUS, env.sender, env.payload),
-                                         time.monotonic()))
+        """Hand the agent every held message it may have now; then, if it still waits
+        for a neighbour that has reported the timestep at hand, tell it that nothing
+        more of that neighbour's will come (its report came after all its messages of
+        the timestep), and go on."""
+        while True:
+            while (env := self.inbox.pop_ready(self.agent)) is not None:
+                self.ledger.received(env.sender, env.kind, len(env.payload))
+                self._emit(self.agent.handle(Received(CONSENSUS, env.sender, env.payload),
+                                             time.monotonic()))
+            t, waiting = self.agent.timestep, self.agent.waiting_for
+            finished = self.gate.reported_since(t, waiting)
+            if not finished:
+                break
+            log.debug("robot %d: robot %d has finished timestep %d without it", self.robot,
+                      finished[0], t)
+            self._emit(self.agent.handle(PeerFinished(finished[0], t), time.monotonic()))
+            if (self.agent.timestep, self.agent.waiting_for) == (t, waiting):
+                break  # the agent had no use for it: nothing more to hand over
         self._sync_subscriptions()
 
     def _on_drop(self, env: Envelope, reason: str) -> None:

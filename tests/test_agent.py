@@ -13,6 +13,8 @@ from agents.agent import (
     SENSE,
     Agent,
     Deadline,
+    NewerData,
+    PeerFinished,
     PeerJoined,
     PeerLeft,
     Phase,
@@ -94,6 +96,49 @@ def test_a_neighbour_that_left_and_came_back_is_waited_for_again() -> None:
     assert agent.phase is Phase.ITERATING  # waiting for the new robot 2
     agent.handle(PeerJoined(3), 1.5)  # a robot that never left: nothing changes
     assert agent.phase is Phase.ITERATING
+
+
+def test_a_neighbour_that_has_finished_the_timestep_is_not_waited_for() -> None:
+    agent = Agent(agent_config(method="posterior", iterations=3), deadline_s=2.0)
+    sense(agent, 5, nbrs=(2,), now=10.0)
+    assert agent.waiting_for == [2]
+    assert agent.handle(PeerFinished(2, 4), 10.1) == []  # done with an earlier one only
+    assert agent.waiting_for == [2] and agent.phase is Phase.ITERATING
+    # Robot 2 has reported timestep 7 (it is ahead): nothing more of timestep 5 will
+    # come from it, so the agent goes on at once, not at its deadline.
+    out = agent.handle(PeerFinished(2, 7), 10.3)
+    assert [decode(m.payload).iteration for m in only(out, CONSENSUS)] == [2, 3]
+    rep = report_of(out)
+    assert rep.t == 5 and rep.wait_ms == pytest.approx(300.0)
+    assert agent.phase is Phase.IDLE and agent.waiting_for == []
+    sense(agent, 6, nbrs=(2,), now=11.0)
+    assert agent.waiting_for == [2]  # the next timestep waits for it again
+
+
+@pytest.mark.parametrize(("newer", "cut"), [(0, False), (1, True)])
+def test_behind_the_world_an_agent_ends_the_consensus_with_the_iteration_at_hand(
+        newer: int, cut: bool) -> None:
+    """Real-time mode: once the world has published a later timestep, the agent stops
+    iterating on this one (its neighbour hears it is done) and catches up."""
+    alone_a, alone_b = _exchange(*_pair(iterations=4), 0)
+    assert alone_a.iterations == alone_b.iterations >= 2
+    a, b = _pair(iterations=4)
+    a.handle(NewerData(newer), 0.0)  # timestep 0 itself: not behind
+    ra, rb = _exchange(a, b, 0)
+    assert ra.iterations == (1 if cut else alone_a.iterations)
+    # Robot 2 is told, and goes on to the last iteration with robot 1's last state.
+    assert rb.iterations == (4 if cut else alone_b.iterations)
+
+
+def test_sensor_data_queued_behind_the_timestep_end_its_consensus_too() -> None:
+    a, b = _pair(iterations=4)
+    sense(a, 0, nbrs=(2,))
+    (state_of_b,) = only(sense(b, 0, nbrs=(1,)), CONSENSUS)
+    sense(a, 1, nbrs=(2,))  # queued behind timestep 0
+    out = a.handle(Received(CONSENSUS, 2, state_of_b.payload), 0.0)
+    sent = [decode(m.payload) for m in only(out, CONSENSUS)]
+    assert [(m.KIND, m.t, m.iteration) for m in sent] == [("done", 0, 1), ("consensus", 1, 1)]
+    assert report_of(out).iterations == 1
 
 
 def test_a_robot_started_mid_run_is_in_a_frame_of_its_own() -> None:

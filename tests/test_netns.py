@@ -28,11 +28,9 @@ RATE = 4  # timesteps of 0.2 s simulated time, run 4 times as fast: 0.05 s each
 # what a cut link lost with exponential backoff, so its next try can come up to about
 # as long after the link is back as the cut lasted; then a second for the agents.
 MERGE_WITHIN = round((CUT_S + 1.0) / (0.2 / RATE))
-# Runs of the 4-robot case, at most, for one that holds throughout. One in five or so
-# fails on this 2-core machine, for reasons that lie in how Zenoh loses and relinks a
-# cut peer (README, "A real link cut"): robot 1 hearing nothing after the links are
-# back, robot 1 stalled for seconds in the cut, or a robot of the others alone for a
-# timestep. A change that breaks the behaviour fails all of them.
+# Runs of a case, at most, for one that holds throughout (README, "A real link cut"):
+# beside two busy loops, 22 of 23 held; the other had robot 1 stalled for seconds in the
+# cut. A change that breaks the behaviour fails all of them.
 ATTEMPTS = 3
 
 

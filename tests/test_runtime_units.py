@@ -25,9 +25,12 @@ from agents.process import Recent
 from cslam import launcher
 from protocol import ConsensusDone, Header, ProtocolError, decode, encode, peek
 from protocol.accounting import ANY, COLUMNS, Ledger, traffic_table
-from protocol.bus import Presence
+from protocol.bus import Incoming, Presence
 from protocol.keys import (
+    AGENT,
+    CONSENSUS,
     RECORDER,
+    REPORT,
     SENSE,
     TRUTH,
     agent_key,
@@ -404,6 +407,55 @@ def test_an_agent_opens_its_bus_to_drop_rather_than_block(
     with pytest.raises(SessionError, match="stop here"):
         process.serve(1, "r", build_config([], []), deadline_s=1.0, join_timeout_s=1.0)
     assert opened == [True]
+
+
+# --- an agent behind or ahead of its neighbours (real-time mode) -----------------------
+
+
+def _arrival(channel: str, robot: int, msg: object) -> Incoming:
+    key = robot_world_key("test", robot, SENSE) if channel == SENSE else \
+        agent_key("test", robot, channel)
+    return Incoming(channel, parse_key(key), encode(msg))  # type: ignore[arg-type]
+
+
+def _agent_shell() -> tuple[process.AgentProcess, _PutLog]:
+    bus = _PutLog("test")
+    shell = process.AgentProcess(bus, agent_config(robot=1, iterations=3),  # type: ignore[arg-type]
+                                 deadline_s=10.0)
+    return shell, bus
+
+
+def _reports(bus: _PutLog) -> list[tuple[int, int]]:
+    """(timestep, iterations) of the reports the agent published."""
+    key = agent_key("test", 1, REPORT)
+    return [(r.t, r.iterations) for r in (decode(p) for k, p in bus.puts if k == key)]
+
+
+def test_an_agent_does_not_wait_for_a_neighbour_that_has_reported_the_timestep() -> None:
+    """Its report came after every message it sent of the timestep: none is to come."""
+    shell, bus = _agent_shell()
+    shell._on_incoming(_arrival(SENSE, 1, sensor_data(robot=1, t=5, nbrs=(2,))))
+    shell._release_senses()
+    assert shell.agent.waiting_for == [2]
+    shell._on_incoming(_arrival(REPORT, 2, report_msg(sender=2, t=4)))
+    assert shell.agent.waiting_for == [2] and _reports(bus) == []
+    shell._on_incoming(_arrival(REPORT, 2, report_msg(sender=2, t=5)))  # done without us
+    assert _reports(bus) == [(5, 3)] and shell.agent.phase is Phase.IDLE
+
+
+def test_an_agent_behind_the_world_cuts_its_consensus_short() -> None:
+    shell, bus = _agent_shell()
+    shell._on_presence(Presence(AGENT, 2, True))
+    shell._on_incoming(_arrival(SENSE, 1, sensor_data(robot=1, t=0, nbrs=(2,))))
+    shell._release_senses()
+    shell._on_incoming(_arrival(SENSE, 1, sensor_data(robot=1, t=1, nbrs=(2,))))
+    shell._release_senses()  # held: robot 2 has not reported timestep 0
+    assert shell.agent.timestep == 0 and shell.agent.iteration == 1
+    state = consensus_msg(random_particles(25, 3), sender=2, t=0, iteration=1)
+    shell._on_incoming(_arrival(CONSENSUS, 2, state))
+    assert _reports(bus) == [(0, 1)]  # one iteration of three
+    sent = [decode(p) for k, p in bus.puts if k == agent_key("test", 1, CONSENSUS)]
+    assert [(m.KIND, m.t, m.iteration) for m in sent] == [("consensus", 0, 1), ("done", 0, 1)]
 
 
 # --- the world's publication ------------------------------------------------------------
