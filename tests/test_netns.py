@@ -29,7 +29,7 @@ RATE = 4  # timesteps of 0.2 s simulated time, run 4 times as fast: 0.05 s each
 # as long after the link is back as the cut lasted; then a second for the agents.
 MERGE_WITHIN = round((CUT_S + 1.0) / (0.2 / RATE))
 # Runs of a case, at most, for one that holds throughout (README, "A real link cut"):
-# beside two busy loops, 44 of 45 held; the other had robot 1 stalled for seconds in the
+# beside two busy loops, 76 of 77 held; the other had robot 1 stalled for seconds in the
 # cut. A change that breaks the behaviour fails both.
 ATTEMPTS = 2
 
