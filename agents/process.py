@@ -250,7 +250,8 @@ class AgentProcess:
                     self.rejections.append(f"{sender}: report: {err}")
                 return
             self.gate.reported(sender, rep.t)
-            self._deliver_ready()  # the agent may be waiting for it at a timestep it is past
+            if sender in self.agent.waiting_for:  # at a timestep the sender is done with
+                self._deliver_ready()
             return
         try:
             env = Envelope.of(sender, ev.payload)
@@ -277,8 +278,8 @@ class AgentProcess:
             self.inbox.on_sense(msg.t, msg.nbr_ids.tolist())
             self._sync_subscriptions()
         self.gate.add(t, payload, time.monotonic())
-        if t is not None:
-            self._handle(NewerData(t))
+        if t is not None:  # it only tells the agent: nothing to send or hand over
+            self._emit(self.agent.handle(NewerData(t), time.monotonic()))
 
     def _release_senses(self) -> None:
         """Hand the agent the sensor data the gate lets through."""

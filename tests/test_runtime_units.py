@@ -409,6 +409,37 @@ def test_an_agent_opens_its_bus_to_drop_rather_than_block(
     assert opened == [True]
 
 
+# --- the world's publication ------------------------------------------------------------
+
+
+class _PutLog(ScriptBus):
+    def __init__(self, run: str) -> None:
+        super().__init__(run, [])
+        self.puts: list[tuple[str, bytes]] = []
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.puts.append((key, payload))
+
+
+def test_the_world_puts_each_robots_sensor_data_before_the_ground_truth() -> None:
+    """The agents wait for their sensor data, the recorder does not wait for the truth:
+    in a lock-step run these puts are on the critical path, and come first."""
+    world = World(load_scenario("paper"), "order")
+    shell = WorldProcess(world, Stepping(realtime=False, rate=1.0, deadline_s=1.0,
+                                         join_timeout_s=1.0, expect_recorder=False))
+    shell.bus = bus = _PutLog("order")  # type: ignore[assignment]
+    ahead = shell._compute()
+    assert ahead is not None and not bus.puts  # computed and encoded, not yet published
+    shell._publish(ahead)
+    keys = [key for key, _ in bus.puts]
+    robots = world.robot_ids
+    assert keys == [robot_world_key("order", k, SENSE) for k in robots] + [
+        world_key("order", TRUTH)]
+    sensed = [decode(payload) for _, payload in bus.puts[:-1]]
+    assert [(m.robot, m.t) for m in sensed] == [(k, 0) for k in robots]
+    assert decode(bus.puts[-1][1]).t == 0
+
+
 # --- an agent behind or ahead of its neighbours (real-time mode) -----------------------
 
 
@@ -456,34 +487,3 @@ def test_an_agent_behind_the_world_cuts_its_consensus_short() -> None:
     assert _reports(bus) == [(0, 1)]  # one iteration of three
     sent = [decode(p) for k, p in bus.puts if k == agent_key("test", 1, CONSENSUS)]
     assert [(m.KIND, m.t, m.iteration) for m in sent] == [("consensus", 0, 1), ("done", 0, 1)]
-
-
-# --- the world's publication ------------------------------------------------------------
-
-
-class _PutLog(ScriptBus):
-    def __init__(self, run: str) -> None:
-        super().__init__(run, [])
-        self.puts: list[tuple[str, bytes]] = []
-
-    def put(self, key: str, payload: bytes) -> None:
-        self.puts.append((key, payload))
-
-
-def test_the_world_puts_each_robots_sensor_data_before_the_ground_truth() -> None:
-    """The agents wait for their sensor data, the recorder does not wait for the truth:
-    in a lock-step run these puts are on the critical path, and come first."""
-    world = World(load_scenario("paper"), "order")
-    shell = WorldProcess(world, Stepping(realtime=False, rate=1.0, deadline_s=1.0,
-                                         join_timeout_s=1.0, expect_recorder=False))
-    shell.bus = bus = _PutLog("order")  # type: ignore[assignment]
-    ahead = shell._compute()
-    assert ahead is not None and not bus.puts  # computed and encoded, not yet published
-    shell._publish(ahead)
-    keys = [key for key, _ in bus.puts]
-    robots = world.robot_ids
-    assert keys == [robot_world_key("order", k, SENSE) for k in robots] + [
-        world_key("order", TRUTH)]
-    sensed = [decode(payload) for _, payload in bus.puts[:-1]]
-    assert [(m.robot, m.t) for m in sensed] == [(k, 0) for k in robots]
-    assert decode(bus.puts[-1][1]).t == 0
