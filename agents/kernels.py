@@ -48,6 +48,14 @@ def readonly(a: np.ndarray) -> np.ndarray:
     return out
 
 
+def strided(a: np.ndarray) -> np.ndarray:
+    """A writable non-contiguous view of a copy of ``a`` (N, C, ...): what the compact
+    encoding's rebuilt states give, slices of wider arrays (numba's layout 'A')."""
+    wide = np.zeros((a.shape[0], a.shape[1] + 1, *a.shape[2:]), a.dtype)
+    wide[:, : a.shape[1]] = a
+    return wide[:, : a.shape[1]]
+
+
 def warm_up() -> None:
     """Call every kernel once, on a tiny problem, with the argument types a run passes,
     so that numba loads (or compiles) each now and not inside the first timestep."""
@@ -70,15 +78,22 @@ def warm_up() -> None:
                      cols, near, obs, 1.0, 0.0, 0.0, 1.0, True, -5.0, 2, 1000, 100.0, 1.0)
     align = k.align_labels(labels, labels.copy())
     own = k.information(means, covs, labels, c)
-    k.fuse_add(own.copy(), own, labels, readonly(means), readonly(covs),
-               np.arange(n, dtype=np.int64), align, 0.5)
+    pair = np.arange(n, dtype=np.int64)
+    # A neighbour's arrays come decoded (read-only), or, in the compact encoding,
+    # rebuilt (writable, contiguous or slices); its labels relabelled by global data
+    # association are writable.
+    as_sent = (readonly, np.copy, strided)
+    for form in as_sent:
+        k.fuse_add(own.copy(), own, labels, form(means), form(covs), pair, align, 0.5)
+        landmarks_problem(form(means), form(covs), form(labels))  # decoding
     k.fuse_finish(own, means, covs, labels)
     k.state_change(log_w, poses, labels, means, log_w.copy(), poses.copy(), labels.copy(),
                    means.copy(), c)
-    landmarks_problem(readonly(means), readonly(covs), readonly(labels))  # decoding
-    counts = readonly(np.ones((n, c), dtype=np.int16))
-    k.missing(labels, means, covs, c, readonly(labels), counts, readonly(means),
-              readonly(covs), np.arange(n, dtype=np.intp), align, 0, 9.0)
+    counts = np.ones((n, c), dtype=np.int16)
+    for their_labels, form in ((readonly, readonly), (np.copy, readonly),
+                               *((np.copy, f) for f in as_sent[1:]), (strided, strided)):
+        k.missing(labels, means, covs, c, their_labels(labels), form(counts), form(means),
+                  form(covs), pair, align, 0, 9.0)
     k.width(labels)
     compact().delta_flags(means, covs, np.ones((n, c), np.int16), labels, means, covs,
                           np.ones((n, c), np.int16), labels, np.arange(n, dtype=np.int32),

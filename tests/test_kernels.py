@@ -41,6 +41,38 @@ def test_a_new_process_loads_every_kernel_from_the_cache() -> None:
     assert hits >= 8
 
 
+NEW_SIGNATURES = """
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+from numba.core.registry import CPUDispatcher
+from agents import compact_kernels, filter_kernels, fusion_kernels, kernels
+from protocol import check_kernels
+kernels.warm_up()
+def signatures():
+    return {(m.__name__, name, str(s)) for m in (filter_kernels, fusion_kernels,
+            compact_kernels, check_kernels) for name, d in vars(m).items()
+            if isinstance(d, CPUDispatcher) for s in d.signatures}
+warmed = signatures()
+from cslam.sim import simulate
+from world.scenario import load_scenario
+paper = load_scenario("paper").with_overrides(steps=60)
+for encoding in ("full", "compact"):
+    simulate(replace(paper, consensus=replace(paper.consensus, encoding=encoding)),
+             Path(tempfile.mkdtemp()) / encoding)
+print(sorted(name for _, name, _ in signatures() - warmed))
+"""
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_warm_up_gives_every_kernel_the_argument_types_of_a_run() -> None:
+    # A kernel called with types warm_up did not pass compiles (or loads) inside a
+    # timestep: on a fresh machine 0.5-1 s per kernel and agent, mid-run. The paper
+    # scenario's first 60 timesteps (robots meet from timestep 32) pass a neighbour's
+    # relabelled labels, and the compact encoding its rebuilt (writable, strided) arrays.
+    assert in_new_process(NEW_SIGNATURES) == ["[]"]
+
+
 def test_an_agent_process_starts_without_scipy_optimize_or_linalg() -> None:
     # scipy.optimize cost an agent a tenth of its start-up (the assignment it was for is
     # compiled: agents.fusion_kernels.assign), and scipy.linalg, which numba's check for
