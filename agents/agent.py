@@ -48,7 +48,14 @@ from agents.frames import (
     detection_transform,
     fuse_transform,
 )
-from agents.global_association import best_map, duplicate_slots, match_maps, relabel, unify
+from agents.global_association import (
+    best_map,
+    duplicate_slots,
+    match_maps,
+    relabel,
+    unify,
+    unshared,
+)
 from agents.particles import ParticleSet
 from agents.se2 import compose, inverse, mean_pose, pose_from_detection, wrap_angle
 from protocol import (
@@ -658,8 +665,12 @@ class Agent:
         may have changed too)."""
         b = int(np.argmax(m.log_w))
         used = m.labels[b] >= 0
+        theirs = m.labels[b, used]
+        ours_only, theirs_only = unshared(mine[2], theirs, self.params.kernels)
+        if not (ours_only.size and theirs_only.size):  # no candidates (most iterations)
+            return m.labels, False
         pairs = match_maps(*mine, np.asarray(m.means[b, used], float),
-                           np.asarray(m.covs[b, used], float), m.labels[b, used],
+                           np.asarray(m.covs[b, used], float), theirs,
                            self.config.map_gate, self.params.kernels)
         if not pairs.size:
             return m.labels, False

@@ -176,21 +176,23 @@ def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView], min_count
     particle's own association disagreed with the best particle's), so it is not added.
     ``compiled``: the search through ``agents.fusion_kernels.missing`` (same result).
     """
-    rows, labels, sources = [], [], []
-    for k, v in enumerate(views):
+    found = []
+    for v in views:
         if compiled:
-            found = kernels.fusion().missing(
+            rc = kernels.fusion().missing(
                 ps.labels, ps.means, ps.covs, ps.width, v.labels, v.counts, v.means, v.covs,
                 v.pair, v.align, min_count, -1.0 if gate is None else gate)
-            r, c = found[:, 0], found[:, 1]
+            found.append((rc[:, 0], rc[:, 1]))
         else:
-            r, c = _missing(ps, v, min_count, gate)
+            found.append(_missing(ps, v, min_count, gate))
+    if not any(r.size for r, _ in found):  # the usual case, once the maps are merged
+        return 0
+    rows, labels, sources = [], [], []
+    for k, (v, (r, c)) in enumerate(zip(views, found, strict=True)):
         rows.append(r)
         labels.append(v.labels[v.pair[r], c])
         sources.append(np.column_stack([np.full(r.size, k), v.pair[r], c]))
     row, label = np.concatenate(rows), np.concatenate(labels)
-    if row.size == 0:
-        return 0
     src = np.concatenate(sources)
     order = np.lexsort((src[:, 0], label, row))  # by particle, label, then view order
     first = np.ones(order.size, dtype=bool)
