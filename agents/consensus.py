@@ -177,10 +177,11 @@ def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView], min_count
     ``compiled``: the search through ``agents.fusion_kernels.missing`` (same result).
     """
     found = []
+    width = ps.width if compiled else 0
     for v in views:
         if compiled:
             rc = kernels.fusion().missing(
-                ps.labels, ps.means, ps.covs, ps.width, v.labels, v.counts, v.means, v.covs,
+                ps.labels, ps.means, ps.covs, width, v.labels, v.counts, v.means, v.covs,
                 v.pair, v.align, min_count, -1.0 if gate is None else gate)
             found.append((rc[:, 0], rc[:, 1]))
         else:
@@ -336,15 +337,13 @@ def state_change(before: ParticleSet, after: ParticleSet, compiled: bool = False
     uniform (|dw| N), positions and landmark means in metres, headings in radians.
     Landmarks that appeared count as an infinite change. ``compiled``: through
     ``agents.fusion_kernels``."""
+    if compiled:
+        return float(kernels.fusion().change_between(
+            before.log_w, before.poses, before.labels, before.means,
+            after.log_w, after.poses, after.labels, after.means))
     width = max(before.width, after.width)
     lb, la = before.labels[:, :width], after.labels[:, :width]
-    if la.shape != lb.shape:
-        return float("inf")
-    if compiled:
-        return float(kernels.fusion().state_change(
-            before.log_w, before.poses, before.labels, before.means,
-            after.log_w, after.poses, after.labels, after.means, width))
-    if (la != lb).any():
+    if la.shape != lb.shape or (la != lb).any():
         return float("inf")
     n = before.n
     dw = np.abs(after.weights() - before.weights()).max() * n

@@ -118,6 +118,21 @@ def state_change(log_w_a: np.ndarray, poses_a: np.ndarray, labels_a: np.ndarray,
     return big
 
 @njit(cache=True)
+def change_between(log_w_a: np.ndarray, poses_a: np.ndarray, labels_a: np.ndarray,
+                   means_a: np.ndarray, log_w_b: np.ndarray, poses_b: np.ndarray,
+                   labels_b: np.ndarray, means_b: np.ndarray) -> float:
+    """``agents.consensus.state_change`` from a to b, whole: over the columns either set
+    occupies, infinite where one set has other particles or lacks such a column (one
+    call where the widths and the change took three)."""
+    span = max(width(labels_a), width(labels_b))
+    if (labels_a.shape[0] != labels_b.shape[0] or span > labels_a.shape[1]
+            or span > labels_b.shape[1]):
+        return np.inf
+    return state_change(log_w_a, poses_a, labels_a, means_a, log_w_b, poses_b, labels_b,
+                        means_b, span)
+
+
+@njit(cache=True)
 def align_labels(labels: np.ndarray, other: np.ndarray) -> np.ndarray:
     """``agents.consensus.align_labels``: per row, a label the other row holds in the
     same slot is found there (the usual case between two states of one robot); any

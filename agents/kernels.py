@@ -31,7 +31,7 @@ def slam() -> ModuleType:
 @cache
 def fusion() -> ModuleType:
     """``agents.fusion_kernels``: ``align_labels``, ``information``, ``fuse_add``,
-    ``fuse_finish``, ``state_change``, ``missing``, ``width``, ``unshared``, ``assign``."""
+    ``fuse_finish``, ``change_between``, ``missing``, ``width``, ``unshared``, ``assign``."""
     return importlib.import_module("agents.fusion_kernels")
 
 
@@ -87,8 +87,8 @@ def warm_up() -> None:
         k.fuse_add(own.copy(), own, labels, form(means), form(covs), pair, align, 0.5)
         landmarks_problem(form(means), form(covs), form(labels))  # decoding
     k.fuse_finish(own, means, covs, labels)
-    k.state_change(log_w, poses, labels, means, log_w.copy(), poses.copy(), labels.copy(),
-                   means.copy(), c)
+    k.change_between(log_w, poses, labels, means, log_w.copy(), poses.copy(),
+                     labels.copy(), means.copy())
     counts = np.ones((n, c), dtype=np.int16)
     for their_labels, form in ((readonly, readonly), (np.copy, readonly),
                                *((np.copy, f) for f in as_sent[1:]), (strided, strided)):

@@ -371,6 +371,22 @@ def test_compiled_fusion_and_state_change_give_the_numpy_reference_results(
     moved.labels[0, 0] = 99
     assert state_change(reference, moved, compiled=True) == np.inf == state_change(
         reference, moved)
+    # Slots beyond the other set's capacity: empty ones change nothing, a landmark there
+    # is a change without end; so is another particle count.
+    wider = reference.copy()
+    wider.reserve(2 * wider.capacity)
+    for a, b in ((reference, wider), (wider, reference)):
+        assert state_change(a, b, compiled=True) == state_change(a, b) == 0.0
+    wider.insert(np.array([0]), np.zeros((1, 2)), np.eye(2)[None], np.array([98]))
+    wider.insert(np.array([0] * 8), np.zeros((8, 2)), np.tile(np.eye(2), (8, 1, 1)),
+                 np.arange(100, 108))
+    assert wider.width > reference.capacity
+    for a, b in ((reference, wider), (wider, reference)):
+        assert state_change(a, b, compiled=True) == np.inf == state_change(a, b)
+    fewer = reference.copy()
+    fewer.select(np.arange(fewer.n - 1))
+    assert state_change(reference, fewer, compiled=True) == np.inf == state_change(
+        reference, fewer)
 
 
 @settings(max_examples=40, deadline=None)

@@ -3,6 +3,7 @@ compile them again (kernels made inside a function would be)."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -71,6 +72,33 @@ def test_warm_up_gives_every_kernel_the_argument_types_of_a_run() -> None:
     # scenario's first 60 timesteps (robots meet from timestep 32) pass a neighbour's
     # relabelled labels, and the compact encoding its rebuilt (writable, strided) arrays.
     assert in_new_process(NEW_SIGNATURES) == ["[]"]
+
+
+BOUNDS = """
+import numpy as np
+from agents.fusion_kernels import change_between
+from tests.factories import random_particles
+a = random_particles(6, 4, seed=1)
+wide, few = random_particles(6, 9, seed=1), random_particles(5, 4, seed=1)
+print(change_between(a.log_w, a.poses, a.labels, a.means, wide.log_w, wide.poses,
+                     wide.labels, wide.means),
+      change_between(wide.log_w, wide.poses, wide.labels, wide.means, a.log_w, a.poses,
+                     a.labels, a.means),
+      change_between(a.log_w, a.poses, a.labels, a.means, few.log_w, few.poses,
+                     few.labels, few.means))
+"""
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_the_state_change_kernel_never_reads_past_either_set(tmp_path: Path) -> None:
+    # Sets of other widths or particle counts are a change without end; compiled code
+    # does not check its indices, so only with numba's bounds checks on (and a cache of
+    # their own) would a read past an array show rather than give some value.
+    out = subprocess.run([sys.executable, "-c", BOUNDS], cwd=ROOT, capture_output=True,
+                         text=True, timeout=600, check=True,
+                         env={**os.environ, "NUMBA_BOUNDSCHECK": "1",
+                              "NUMBA_CACHE_DIR": str(tmp_path)})
+    assert out.stdout.split() == ["inf", "inf", "inf"]
 
 
 def test_an_agent_process_starts_without_scipy_optimize_or_linalg() -> None:
