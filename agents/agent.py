@@ -49,6 +49,7 @@ from agents.frames import (
     fuse_transform,
 )
 from agents.global_association import (
+    best_labels,
     best_map,
     duplicate_slots,
     match_maps,
@@ -632,13 +633,13 @@ class Agent:
                                         np.array([m.degree for m in msgs]))
         self_w = 1.0 - ws.sum()
         views = []
-        mine = None if self.params.known else best_map(self.ps)
+        mine = None if self.params.known else best_labels(self.ps)
         for m, w in zip(msgs, ws, strict=True):
             labels = m.labels
             if mine is not None:
                 labels, unified = self._associate(m, mine)
                 if unified:  # our labels may have changed, and the best map's with them
-                    mine = best_map(self.ps)
+                    mine = best_labels(self.ps)
             views.append(self._view(step, m, float(w), labels))
         method = self.config.method
         ps = self.ps
@@ -657,19 +658,18 @@ class Agent:
             add_missing_landmarks(ps, views, SHARE_MIN_COUNT, self.config.map_gate,
                                   self.params.kernels)
 
-    def _associate(self, m: ConsensusMsg, mine: tuple[np.ndarray, np.ndarray, np.ndarray]
-                   ) -> tuple[np.ndarray, bool]:
-        """Global data association (20)-(22) of our best map ``mine`` (``best_map``) with
-        the neighbour's: pairs take the smaller label on both sides. Returns the
-        neighbour's labels so relabelled, and whether any pair was found (then ours
-        may have changed too)."""
+    def _associate(self, m: ConsensusMsg, mine: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Global data association (20)-(22) of our best map (its labels ``mine``:
+        ``best_labels``) with the neighbour's: pairs take the smaller label on both
+        sides. Returns the neighbour's labels so relabelled, and whether any pair was
+        found (then ours may have changed too)."""
         b = int(np.argmax(m.log_w))
         used = m.labels[b] >= 0
         theirs = m.labels[b, used]
-        ours_only, theirs_only = unshared(mine[2], theirs, self.params.kernels)
+        ours_only, theirs_only = unshared(mine, theirs, self.params.kernels)
         if not (ours_only.size and theirs_only.size):  # no candidates (most iterations)
             return m.labels, False
-        pairs = match_maps(*mine, np.asarray(m.means[b, used], float),
+        pairs = match_maps(*best_map(self.ps), np.asarray(m.means[b, used], float),
                            np.asarray(m.covs[b, used], float), theirs,
                            self.config.map_gate, self.params.kernels)
         if not pairs.size:

@@ -124,6 +124,12 @@ def best_map(ps: ParticleSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return ps.means[i, used], ps.covs[i, used], ps.labels[i, used]
 
 
+def best_labels(ps: ParticleSet) -> np.ndarray:
+    """The labels of ``best_map`` alone, shape (M,)."""
+    labels = ps.labels[ps.best()]
+    return labels[labels >= 0]
+
+
 def relabel(labels: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndarray:
     """Replace label old[j] by new[j] everywhere.
 

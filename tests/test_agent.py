@@ -240,23 +240,32 @@ def test_a_neighbours_landmark_is_taken_once_its_count_reaches_three(
     assert set(agent.ps.labels[agent.ps.labels >= 0].tolist()) == {101}
 
 
-def test_a_landmark_both_hold_under_different_labels_takes_the_smaller_on_both() -> None:
-    # Global data association (20)-(22) in the agent: our landmark 10 and the
-    # neighbour's 5 lie at the same place, 11 is held by both; after one iteration we
-    # call it 5, and the neighbour's set as fused carries no 10.
+@pytest.mark.parametrize("third", [False, True])
+def test_a_landmark_both_hold_under_different_labels_takes_the_smaller_on_both(
+        third: bool) -> None:
+    # Global data association (20)-(22) in the agent: our landmark 10 and neighbour 2's
+    # 5 lie at the same place, 11 is held by both; after one iteration we call it 5 and
+    # have fused their estimates. A third robot that still calls it 10 is associated
+    # with the map as relabelled, and fused too.
+    nbrs = (2, 3) if third else (2,)
     agent = Agent(agent_config(robot=1, iterations=1))
-    sense(agent, 0, nbrs=(2,), n_obs=0)
+    sense(agent, 0, nbrs=nbrs, n_obs=0)
     where = np.array([[10.0, 0.0], [0.0, 10.0]])
     agent.ps = random_particles(n=25, m=2, seed=4, labels=np.tile(np.array([10, 11]), (25, 1)))
     agent.ps.means[:] = where
     agent.ps.covs[:] = 0.1 * np.eye(2)
-    theirs = random_particles(n=25, m=2, seed=5, labels=np.tile(np.array([5, 11]), (25, 1)))
-    theirs.means[:] = where + 0.05
-    theirs.covs[:] = 0.1 * np.eye(2)
-    msg = consensus_msg(theirs, sender=2, t=0, iteration=1, frame=agent.frame)
-    report_of(agent.handle(Received(CONSENSUS, 2, encode(msg)), 0.0))
+    for k in nbrs:
+        labels = np.array([5 if k == 2 else 10, 11])
+        theirs = random_particles(n=25, m=2, seed=4 + k, labels=np.tile(labels, (25, 1)))
+        theirs.means[:] = where + 0.06
+        theirs.covs[:] = 0.1 * np.eye(2)
+        msg = consensus_msg(theirs, sender=k, t=0, iteration=1, frame=agent.frame)
+        out = agent.handle(Received(CONSENSUS, k, encode(msg)), 0.0)
+    report_of(out)
     assert set(agent.ps.labels[agent.ps.labels >= 0].tolist()) == {5, 11}
-    assert np.allclose(agent.ps.means[:, :2], where + 0.025, atol=0.01)  # fused, 50/50
+    # Metropolis weights: 1/2 each with one neighbour, 1/3 each with two.
+    pull = 0.03 if not third else 0.04
+    assert np.allclose(agent.ps.means[:, :2], where + pull, atol=1e-9)
 
 
 def test_the_single_method_never_communicates() -> None:
