@@ -177,10 +177,14 @@ class ParticleSet:
             return
         self.labels[mask] = EMPTY
         order = np.argsort(self.labels < 0, axis=1, kind="stable")
-        self.means = np.take_along_axis(self.means, order[:, :, None], axis=1)
-        self.covs = np.take_along_axis(self.covs, order[:, :, None, None], axis=1)
-        self.labels = np.take_along_axis(self.labels, order, axis=1)
-        self.counts = np.take_along_axis(self.counts, order, axis=1)
+        # Each particle's slots in that order: np.take of rows of the flattened (N C)
+        # slots, some 20 times faster than np.take_along_axis for the covariances.
+        n, c = self.labels.shape
+        flat = (np.arange(n)[:, None] * c + order).ravel()
+        for name in ("means", "covs", "labels", "counts"):
+            a = getattr(self, name)
+            setattr(self, name, np.take(a.reshape(n * c, *a.shape[2:]), flat, axis=0)
+                    .reshape(a.shape))
 
     def transform(self, T: np.ndarray) -> None:
         """Re-express the whole set in a new frame: T is the current frame in the new one.
