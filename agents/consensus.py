@@ -176,16 +176,14 @@ def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView], min_count
     particle's own association disagreed with the best particle's), so it is not added.
     ``compiled``: the search through ``agents.fusion_kernels.missing`` (same result).
     """
-    found = []
-    width = ps.width if compiled else 0
-    for v in views:
-        if compiled:
-            rc = kernels.fusion().missing(
-                ps.labels, ps.means, ps.covs, width, v.labels, v.counts, v.means, v.covs,
-                v.pair, v.align, min_count, -1.0 if gate is None else gate)
-            found.append((rc[:, 0], rc[:, 1]))
-        else:
-            found.append(_missing(ps, v, min_count, gate))
+    if compiled:
+        width, near = ps.width, -1.0 if gate is None else gate
+        found = [(rc[:, 0], rc[:, 1]) for rc in (
+            kernels.fusion().missing(ps.labels, ps.means, ps.covs, width, v.labels, v.counts,
+                                     v.means, v.covs, v.pair, v.align, min_count, near)
+            for v in views)]
+    else:
+        found = [_missing(ps, v, min_count, gate) for v in views]
     if not any(r.size for r, _ in found):  # the usual case, once the maps are merged
         return 0
     rows, labels, sources = [], [], []

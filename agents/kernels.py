@@ -90,8 +90,8 @@ def warm_up() -> None:
     k.change_between(log_w, poses, labels, means, log_w.copy(), poses.copy(),
                      labels.copy(), means.copy())
     counts = np.ones((n, c), dtype=np.int16)
-    for their_labels, form in ((readonly, readonly), (np.copy, readonly),
-                               *((np.copy, f) for f in as_sent[1:]), (strided, strided)):
+    for their_labels, form in ((readonly, readonly), (np.copy, readonly), (np.copy, np.copy),
+                               (np.copy, strided), (strided, strided)):
         k.missing(labels, means, covs, c, their_labels(labels), form(counts), form(means),
                   form(covs), pair, align, 0, 9.0)
     k.width(labels)
