@@ -36,10 +36,10 @@ def scaling_figure(result: dict[str, Any], path: Path) -> Path:
     curves = [("separate teams of 4", result["scaling_detail"])]
     if "scaling_one_team_detail" in result:
         curves.append(("one team", result["scaling_one_team_detail"]))
-    for label, detail in curves:
+    for label, detail in curves:  # a robot count whose runs all failed is not there
+        ks = sorted(int(k) for k in detail)
         for ax, key in ((axes[0, 0], "wall_s_per_timestep"), (axes[0, 1], "realtime_factor")):
-            _spread(ax, robots, [detail[str(k)][key] for k in robots], marker="o",
-                    label=label)
+            _spread(ax, ks, [detail[str(k)][key] for k in ks], marker="o", label=label)
     for ax, label in ((axes[0, 0], "wall s per timestep"), (axes[0, 1], "real-time factor")):
         ax.set_xlabel("robots")
         ax.set_ylabel(label)

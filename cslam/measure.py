@@ -11,10 +11,12 @@ processes over Zenoh), ``bytes_per_iteration`` (one particle set, full and compa
 ``compact_bytes_ratio`` (bytes per timestep, compact over full, default scenario),
 ``realtime_factor`` (default `cslam run`), ``scaling`` (robots -> wall seconds per
 timestep of `cslam run`, lock-step, separate teams of 4: each robot's work that of the
-paper world), ``scaling_one_team`` (the same, one team: maps and neighbourhoods grow
-with the world) and ``scaling_apart`` (robots -> wall seconds per timestep of each of
-robots / 4 separate runs of the paper scenario at once: the same work as ``scaling``
-without one shared run, so what sharing the machine costs).
+paper world), ``scaling_growth`` (robots -> that time over the 4-robot run's, the
+median of the ratios within each round of runs; linear growth is robots / 4),
+``scaling_one_team`` and ``scaling_one_team_growth`` (the same, one team: maps and
+neighbourhoods grow with the world) and ``scaling_apart`` (robots -> wall seconds per
+timestep of each of robots / 4 separate runs of the paper scenario at once: the same
+work as ``scaling`` without one shared run, so what sharing the machine costs).
 """
 
 from __future__ import annotations
@@ -55,7 +57,7 @@ LANDMARKS = 100  # per particle, in the consensus benchmarks
 # Scaling: the paper scenario and its tiled copies (world.tiles), as separate teams (each
 # robot's work that of the paper world: what the runtime adds) and as one team.
 TEAMS = {4: "paper", 8: "teams8", 16: "teams16", 32: "teams32"}
-ONE_TEAM = {8: "tiles8", 16: "tiles16", 32: "tiles32"}  # its 4-robot point is TEAMS'
+ONE_TEAM = {4: "paper", 8: "tiles8", 16: "tiles16", 32: "tiles32"}
 
 
 def stats(values: list[float]) -> dict[str, float]:
@@ -445,39 +447,53 @@ def simultaneous(runs: int, scenario: str, steps: int, repeats: int,
     return stats(per_step) if per_step else None
 
 
-def scaling(scenarios: dict[int, str], steps: int, repeats: int,
-            failures: list[str]) -> dict[str, Any]:
+def scaling(scenarios: dict[int, str], steps: int, repeats: int, failures: list[str],
+            base_runs: int = 1) -> dict[str, Any]:
     """Wall seconds per timestep and real-time factor of `cslam run` (lock-step) on
-    each scenario, by robot count. The repeats go round the scenarios in turn, so that
-    the machine's drift falls on every robot count alike and their ratios hold. A run
-    that fails goes to ``failures``; a robot count none of whose runs ended well is left
-    out."""
+    each scenario, by robot count, and how the time per timestep grows from the
+    smallest robot count: its ratio to the smallest's within each round (``growth``;
+    ``linear`` is the ratio of the robot counts). The repeats go round the scenarios in
+    turn, so that the machine's drift falls on every robot count of a round alike and
+    their ratios hold; the smallest runs ``base_runs`` times a round, the median of
+    which is the round's. A run that fails goes to ``failures``; a robot count none of
+    whose runs ended well is left out."""
     walls: dict[int, list[float]] = {k: [] for k in scenarios}
     per_step: dict[int, list[float]] = {k: [] for k in scenarios}
     rtf: dict[int, list[float]] = {k: [] for k in scenarios}
+    rounds: list[dict[int, float]] = []
+    base = min(scenarios)
     for i in range(repeats):
+        this: dict[int, list[float]] = {}
         for k, scenario in scenarios.items():
-            if (timed := attempt([f"--scenario={scenario}", f"--steps={steps}"],
-                                 failures)) is None:
-                continue
-            wall, summary = timed
-            done, run_wall = summary["totals"]["steps"], summary["totals"]["wall_s"]
-            walls[k].append(wall)
-            # Per timestep from the first timestep on: process start-up (k agents
-            # importing numpy and friends) is a one-off that short runs would smear in.
-            per_step[k].append(run_wall / done)
-            rtf[k].append(0.2 * done / run_wall)
-            print(f"  {k:2d} robots, run {i + 1} of {repeats}: {run_wall / done:.4f} s per "
-                  "timestep", flush=True)
+            for _ in range(base_runs if k == base else 1):
+                if (timed := attempt([f"--scenario={scenario}", f"--steps={steps}"],
+                                     failures)) is None:
+                    continue
+                wall, summary = timed
+                done, run_wall = summary["totals"]["steps"], summary["totals"]["wall_s"]
+                walls[k].append(wall)
+                # Per timestep from the first timestep on: process start-up (k agents
+                # importing numpy and friends) is a one-off that short runs would smear.
+                per_step[k].append(run_wall / done)
+                this.setdefault(k, []).append(run_wall / done)
+                rtf[k].append(0.2 * done / run_wall)
+                print(f"  {k:2d} robots, round {i + 1} of {repeats}: {run_wall / done:.4f} s "
+                      "per timestep", flush=True)
+        rounds.append({k: statistics.median(v) for k, v in this.items()})
     out: dict[str, Any] = {}
     for k in scenarios:
         if not walls[k]:
             continue
         out[str(k)] = {"wall_s": stats(walls[k]), "wall_s_per_timestep": stats(per_step[k]),
                        "realtime_factor": stats(rtf[k]), "steps": steps}
-        print(f"  {k:2d} robots: {shown(out[str(k)]['wall_s_per_timestep'], ' s', 3)} "
-              f"per timestep, real-time factor {shown(out[str(k)]['realtime_factor'])}",
-              flush=True)
+        line = (f"  {k:2d} robots: {shown(out[str(k)]['wall_s_per_timestep'], ' s', 3)} "
+                f"per timestep, real-time factor {shown(out[str(k)]['realtime_factor'])}")
+        ratios = [r[k] / r[base] for r in rounds if k != base and k in r and base in r]
+        if ratios:
+            out[str(k)]["growth"] = {**stats(ratios), "linear": k / base}
+            line += (f"; {shown(out[str(k)]['growth'], ' x', 2)} the {base}-robot time "
+                     f"(linear: {k / base:g} x)")
+        print(line, flush=True)
     return out
 
 
@@ -559,14 +575,16 @@ def run_bench(quick: bool, result: dict[str, Any]) -> None:
     steps, repeats = (90, 2) if quick else (150, 3)
     print("cslam run vs robot count (lock-step), separate teams of 4 (teams*): wall s per "
           "timestep", flush=True)
-    teams = scaling(TEAMS, steps, repeats, failures)
+    # The 4-robot run, a second or so of lock-step that waits on messages, is the
+    # noisiest and the cheapest, and the denominator of every growth: three a round.
+    teams = scaling(TEAMS, steps, repeats, failures, base_runs=3)
     print("the same, one team (tiles*)", flush=True)
-    # The paper scenario is the 4-robot point of both.
-    one = ({"4": teams["4"]} if "4" in teams else {}) | scaling(ONE_TEAM, steps, repeats,
-                                                                failures)
+    one = scaling(ONE_TEAM, steps, repeats, failures, base_runs=3)
     for key, detail in (("scaling", teams), ("scaling_one_team", one)):
         result[f"{key}_detail"] = detail
         result[key] = {k: v["wall_s_per_timestep"]["median"] for k, v in detail.items()}
+        result[f"{key}_growth"] = {k: v["growth"]["median"] for k, v in detail.items()
+                                   if "growth" in v}
     print("separate 4-robot runs (paper) at once, as many as teams: wall s per timestep "
           "of each", flush=True)
     apart: dict[str, Any] = {}

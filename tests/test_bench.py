@@ -47,8 +47,9 @@ def test_scaling_figure_is_a_png(tmp_path: Path) -> None:
     detail = {str(k): {"wall_s_per_timestep": spread, "realtime_factor": spread}
               for k in (4, 8)}
     apart = {"8": spread}
+    one_team = {"4": detail["4"]}  # its 8-robot runs all failed
     for result in ({"scaling_detail": detail},
-                   {"scaling_detail": detail, "scaling_one_team_detail": detail,
+                   {"scaling_detail": detail, "scaling_one_team_detail": one_team,
                     "scaling_apart_detail": apart}):
         path = scaling_figure(result, tmp_path / "s.png")
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -74,19 +75,23 @@ def test_separate_runs_at_once_are_timed_per_timestep() -> None:
     assert failures == []
 
 
-def _fake_runs(monkeypatch: pytest.MonkeyPatch, failing: str) -> list[str]:
+def _fake_runs(monkeypatch: pytest.MonkeyPatch, failing: str,
+               walls: dict[str, list[float]] | None = None) -> list[str]:
     """`cslam run` stand-ins: a run of scenario ``failing`` exits 3, any other writes
-    a summary of 5 timesteps in 0.05 s. Returns the list of their arguments, filled as
-    they start."""
+    a summary of 5 timesteps in 0.05 s, or in the next of ``walls[scenario]``. Returns
+    the list of their arguments, filled as they start."""
     started: list[str] = []
 
     def start(args: list[str], out: Path) -> subprocess.Popen[bytes]:
         started.append(" ".join(args))
+        scenario = args[0].removeprefix("--scenario=")
+        wall = walls[scenario].pop(0) if walls and scenario in walls else 0.05
         code = ("import sys; sys.exit(3)" if f"--scenario={failing}" in args else
                 "import json, pathlib, sys; p = pathlib.Path(sys.argv[1]); p.mkdir(); "
                 "(p / 'summary.json').write_text(json.dumps("
-                "{'totals': {'steps': 5, 'wall_s': 0.05}}))")
-        return subprocess.Popen([sys.executable, "-c", code, str(out), "run", *args])
+                "{'totals': {'steps': 5, 'wall_s': float(sys.argv[2])}}))")
+        return subprocess.Popen([sys.executable, "-c", code, str(out), str(wall), "run",
+                                 *args])
 
     monkeypatch.setattr(measure, "_start_run", start)
     return started
@@ -94,10 +99,28 @@ def _fake_runs(monkeypatch: pytest.MonkeyPatch, failing: str) -> list[str]:
 
 def test_the_scaling_runs_take_turns_so_that_drift_spares_the_ratios(
         monkeypatch: pytest.MonkeyPatch) -> None:
-    started = _fake_runs(monkeypatch, failing="none")
+    # The machine twice as slow in the second round: each round's ratio is what counts.
+    started = _fake_runs(monkeypatch, failing="none",
+                         walls={"paper": [0.05, 0.10], "teams32": [0.45, 0.80]})
     out = scaling({4: "paper", 32: "teams32"}, steps=5, repeats=2, failures=[])
     assert started == ["--scenario=paper --steps=5", "--scenario=teams32 --steps=5"] * 2
     assert sorted(out) == ["32", "4"]
+    assert out["32"]["growth"] == {"median": pytest.approx(8.5), "min": pytest.approx(8.0),
+                                   "max": pytest.approx(9.0), "linear": 8.0}
+    assert "growth" not in out["4"]
+
+
+def test_the_smallest_team_runs_several_times_a_round_and_its_median_counts(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    started = _fake_runs(monkeypatch, failing="none",
+                         walls={"paper": [0.05, 0.06, 0.50], "teams32": [0.45]})
+    out = scaling({4: "paper", 32: "teams32"}, steps=5, repeats=1, failures=[],
+                  base_runs=3)
+    assert started == ["--scenario=paper --steps=5"] * 3 + ["--scenario=teams32 --steps=5"]
+    assert out["4"]["wall_s_per_timestep"] == {"median": pytest.approx(0.012),
+                                               "min": pytest.approx(0.01),
+                                               "max": pytest.approx(0.1)}
+    assert out["32"]["growth"]["median"] == pytest.approx(7.5)  # 0.45 / 0.06
 
 
 def test_a_failed_run_is_left_out_listed_and_the_bench_goes_on(
@@ -108,6 +131,7 @@ def test_a_failed_run_is_left_out_listed_and_the_bench_goes_on(
                   failures=failures)
     assert sorted(out) == ["16", "4"]
     assert out["4"]["wall_s_per_timestep"]["median"] == pytest.approx(0.01)
+    assert out["16"]["growth"]["median"] == pytest.approx(1.0)  # the rounds it ran in
     assert len(failures) == 2
     assert all("--scenario=teams8" in f and "exited with code 3" in f for f in failures)
     assert simultaneous(2, "teams8", steps=5, repeats=1, failures=failures) is None
