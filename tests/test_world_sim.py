@@ -9,6 +9,8 @@ import sys
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from protocol import GroundTruth, SensorData, WorldInfo, decode, encode
 from world.motion import (
@@ -25,7 +27,7 @@ from world.motion import (
 )
 from world.radio import comm_types, cut_mask, link_strengths
 from world.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
-from world.sensors import add_noise, in_view, polar, robot_detections
+from world.sensors import add_noise, in_view, landmarks_in_view, polar, robot_detections
 from world.simulation import World, WorldStep
 
 PI = math.pi
@@ -159,6 +161,25 @@ def test_in_view_limits() -> None:
     assert in_view(np.array([[1.0, -PI]]), 30.0, 2 * PI).tolist() == [True]
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.integers(1, 6), st.integers(0, 40), st.floats(1.0, 60.0), st.floats(0.1, 2 * PI),
+       st.integers(0, 2**32 - 1))
+def test_landmarks_in_view_are_what_polar_and_in_view_give_of_every_pair(
+        poses: int, points: int, max_range: float, fov: float, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0.0, 100.0, (poses, 2))
+    p = np.column_stack([xy, rng.uniform(-PI, PI, poses)])
+    lm = rng.uniform(-10.0, 110.0, (points, 2))
+    z = polar(p, lm)
+    seen = in_view(z, max_range, fov)
+    got = landmarks_in_view(p, lm, max_range, fov)
+    assert len(got) == poses
+    for k, (ids, zk) in enumerate(got):
+        assert ids.dtype == np.int32 and zk.shape == (ids.size, 2)
+        assert ids.tolist() == np.flatnonzero(seen[k]).tolist()
+        assert np.array_equal(zk, z[k, ids])  # the same values, to the bit
+
+
 def test_noise_keeps_ranges_valid() -> None:
     z = np.array([[0.1, 0.5]] * 2000)
     noisy = add_noise(z, [1.0, 0.0], np.random.default_rng(1))
@@ -204,10 +225,15 @@ def test_a_sensor_that_misses_measures_that_share_of_what_it_sees() -> None:
     timestep, each by its own draw, never one out of view."""
     text = ('association = "known"\nsteps = 200\n' + QUIET + LANDMARKS
             + robot(1, 10.0, 20.0, HALF_PI, "[[10.0, 40.0], [30.0, 40.0]]", loops=5))
-    full = [st.sensor[1].obs_ids.tolist() for st in run(World(scenario(text), "r"))]
-    half = [st.sensor[1].obs_ids.tolist() for st in run(World(scenario(
+    full_data = [step.sensor[1] for step in run(World(scenario(text), "r"))]
+    half_data = [step.sensor[1] for step in run(World(scenario(
         text.replace("[sensor]\n", "[sensor]\ndetect_prob = 0.5\n")), "r"))]
+    full = [d.obs_ids.tolist() for d in full_data]
+    half = [d.obs_ids.tolist() for d in half_data]
     assert all(set(h) <= set(f) for h, f in zip(half, full, strict=True))
+    for h, f in zip(half_data, full_data, strict=True):  # each measures its own landmark
+        measured = dict(zip(f.obs_ids.tolist(), f.obs.tolist(), strict=True))
+        assert [measured[i] for i in h.obs_ids.tolist()] == h.obs.tolist()
     share = sum(map(len, half)) / sum(map(len, full))
     assert 0.4 < share < 0.6, share
     assert len({tuple(h) for h in half}) > 3  # not the same subset every time

@@ -7,6 +7,8 @@ bearing is within half its field of view either side of the heading.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -32,6 +34,28 @@ def in_view(z: ArrayLike, max_range: float, fov: float) -> np.ndarray:
     """
     z = np.asarray(z, dtype=float)
     return (z[..., 0] < max_range) & (np.abs(z[..., 1]) <= fov / 2)
+
+
+def landmarks_in_view(poses: ArrayLike, points: ArrayLike, max_range: float, fov: float
+                      ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """For each pose, the points its sensor sees (``in_view``) and their noise-free range
+    and bearing, the values ``polar`` gives. Only the pairs within ``max_range`` along
+    both axes are measured: in a large world a robot is near a few of the points, and
+    measuring every pair grew with the robots times the points.
+
+    poses : shape (K, 3); points : shape (M, 2) -> for each pose (ids, z): ids shape (n,)
+    int32 ascending, z shape (n, 2)
+    """
+    poses = np.asarray(poses, dtype=float)
+    x, y = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 2).T)
+    dx, dy = x[None, :] - poses[:, 0, None], y[None, :] - poses[:, 1, None]  # (K, M)
+    k, m = np.nonzero((np.abs(dx) <= max_range) & (np.abs(dy) <= max_range))
+    dx, dy = dx[k, m], dy[k, m]  # by pose, then point
+    z = np.stack([np.hypot(dx, dy), wrap_angle(np.arctan2(dy, dx) - poses[k, 2])], axis=-1)
+    seen = in_view(z, max_range, fov)
+    k, m, z = k[seen], m[seen].astype(np.int32), z[seen]
+    ends = np.searchsorted(k, np.arange(len(poses) + 1)).tolist()
+    return [(m[a:b], z[a:b]) for a, b in itertools.pairwise(ends)]
 
 
 def add_noise(z: ArrayLike, sigmas: ArrayLike, rng: np.random.Generator) -> np.ndarray:

@@ -18,11 +18,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.messages import WORLD_ID, AgentConfig, GroundTruth, SensorData, WorldInfo
+from protocol.messages import (
+    WORLD_ID,
+    AgentConfig,
+    GroundTruth,
+    SensorData,
+    WorldInfo,
+    unchecked,
+)
 from world.motion import Controller, Drive, Pose, Route, drive, wrap
 from world.radio import Cut, LinkDrops, link_strengths
 from world.scenario import Scenario, ScenarioError, dump_scenario
-from world.sensors import add_noise, in_view, polar, robot_detections
+from world.sensors import add_noise, landmarks_in_view, robot_detections
 
 CONTROL_NOISE, OBSERVATION_NOISE, DETECTION_NOISE, SHUFFLE, MISSES = range(5)
 
@@ -168,10 +175,10 @@ class World:
         links, cut = self._drops.apply(time, link_strengths(poses, s.radio.range))
         detects, det = robot_detections(poses, s.detect.max_range,
                                         np.deg2rad(s.detect.fov_deg))
-        z = polar(poses, self._landmarks)
-        seen = in_view(z, s.sensor.max_range, np.deg2rad(s.sensor.fov_deg))
-        sensor = {robot: self._sense(robot, t, time, controls[k], z[k], seen[k],
-                                     det[k], detects[k], links[k], final)
+        seen = landmarks_in_view(poses, self._landmarks, s.sensor.max_range,
+                                 np.deg2rad(s.sensor.fov_deg))
+        sensor = {robot: self._sense(robot, t, time, controls[k], *seen[k], det[k],
+                                     detects[k], links[k], final)
                   for k, robot in enumerate(self.robot_ids)}
         truth = GroundTruth(run=self.run, sender=WORLD_ID, t=t, time=time,
                             robot_ids=self._ids.copy(), poses=poses.copy(), links=links,
@@ -181,30 +188,30 @@ class World:
         return WorldStep(t=t, time=time, sensor=sensor, truth=truth, final=final, cut=cut)
 
     def _sense(self, robot: int, t: int, time: float, controls: np.ndarray,
-               z: np.ndarray, seen: np.ndarray, det: np.ndarray, detects: np.ndarray,
+               ids: np.ndarray, z: np.ndarray, det: np.ndarray, detects: np.ndarray,
                links: np.ndarray, final: bool) -> SensorData:
         """Robot ``robot``'s noisy data for one timestep.
 
-        controls : shape (S, 2) true (v, steer); z : shape (L, 2) true range-bearing to
-        every landmark, seen : shape (L,) which it sees; det : shape (K, 3) true
+        controls : shape (S, 2) true (v, steer); ids : shape (n,) the landmarks in view,
+        ascending, z : shape (n, 2) their true range-bearing; det : shape (K, 3) true
         detection measurements of every robot, detects : shape (K,) which it sees;
         links : shape (K,) its signal strengths.
         """
         rng_control, rng_obs, rng_det, rng_shuffle, rng_miss = self._rngs[robot]
         # the odometry reports the commanded controls plus noise; the truth used none
         noisy = controls + rng_control.standard_normal(controls.shape) * self._control_sigma
-        ids = np.flatnonzero(seen).astype(np.int32)
         p = self.scenario.sensor.detect_prob
         if p < 1.0:  # (no draw at 1: the other streams are those of a sensor that never misses)
-            ids = ids[rng_miss.random(len(ids)) < p]
-        obs = add_noise(z[ids], self._obs_sigma, rng_obs)
+            hit = rng_miss.random(len(ids)) < p
+            ids, z = ids[hit], z[hit]
+        obs = add_noise(z, self._obs_sigma, rng_obs)
         if self.scenario.association == "unknown":
             order = rng_shuffle.permutation(len(ids))  # the order must not leak identity
             obs, ids = obs[order], np.full(len(ids), -1, dtype=np.int32)
         seen_robots = np.flatnonzero(detects)
         nbrs = np.flatnonzero(links > 0)
-        return SensorData(
-            run=self.run, sender=WORLD_ID, robot=robot, t=t, time=time,
+        return unchecked(  # built of the world's own arrays; every receiver validates
+            SensorData, run=self.run, sender=WORLD_ID, robot=robot, t=t, time=time,
             dts=np.full(len(controls), self.scenario.motion.dt), controls=noisy,
             obs=obs, obs_ids=ids, det_ids=self._ids[seen_robots],
             det=add_noise(det[seen_robots], self._det_sigma, rng_det),
