@@ -52,7 +52,7 @@ from agents.global_association import (
     best_labels,
     best_map,
     duplicate_slots,
-    match_maps,
+    match_among,
     relabel,
     unify,
     unshared,
@@ -669,9 +669,11 @@ class Agent:
         ours_only, theirs_only = unshared(mine, theirs, self.params.kernels)
         if not (ours_only.size and theirs_only.size):  # no candidates (most iterations)
             return m.labels, False
-        pairs = match_maps(*best_map(self.ps), np.asarray(m.means[b, used], float),
-                           np.asarray(m.covs[b, used], float), theirs,
-                           self.config.map_gate, self.params.kernels)
+        means, covs, labels = best_map(self.ps)  # ``mine`` are its labels
+        ia, ib = match_among(means, covs, ours_only, np.asarray(m.means[b, used], float),
+                             np.asarray(m.covs[b, used], float), theirs_only,
+                             self.config.map_gate, self.params.kernels)
+        pairs = np.stack([labels[ia], theirs[ib]], axis=1)
         if not pairs.size:
             return m.labels, False
         unify(self.ps, pairs)

@@ -68,6 +68,15 @@ def match_indices(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
     labels_* : shape (A,) / (B,);  gate : chi-square bound  ->  two int arrays, shape (P,)
     """
     ia, ib = unshared(labels_a, labels_b, compiled)
+    return match_among(means_a, covs_a, ia, means_b, covs_b, ib, gate, compiled)
+
+
+def match_among(means_a: np.ndarray, covs_a: np.ndarray, ia: np.ndarray,
+                means_b: np.ndarray, covs_b: np.ndarray, ib: np.ndarray, gate: float,
+                compiled: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``match_indices`` once its candidates are known: the landmarks ``ia`` of a and
+    ``ib`` of b (``unshared``). ->  two int arrays, shape (P,), of indices into a and b
+    """
     if ia.size == 0 or ib.size == 0:
         return ia[:0], ib[:0]
     d2 = pairwise_d2(means_a[ia], covs_a[ia], means_b[ib], covs_b[ib])
@@ -103,18 +112,6 @@ def unambiguous_pairs(means_a: np.ndarray, covs_a: np.ndarray, means_b: np.ndarr
             else np.full(d2.shape[1], np.inf))[ib]
     keep = (best < gate) & (row2 - best >= margin) & (col2 - best >= margin)
     return ia[keep], ib[keep]
-
-
-def match_maps(means_a: np.ndarray, covs_a: np.ndarray, labels_a: np.ndarray,
-               means_b: np.ndarray, covs_b: np.ndarray, labels_b: np.ndarray,
-               gate: float, compiled: bool = False) -> np.ndarray:
-    """Label pairs (a, b), a != b, judged to be the same landmark (see match_indices).
-
-    ->  int64 array, shape (P, 2)
-    """
-    ia, ib = match_indices(means_a, covs_a, labels_a, means_b, covs_b, labels_b, gate,
-                           compiled)
-    return np.stack([labels_a[ia], labels_b[ib]], axis=1)
 
 
 def best_map(ps: ParticleSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

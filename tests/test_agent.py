@@ -268,6 +268,24 @@ def test_a_landmark_both_hold_under_different_labels_takes_the_smaller_on_both(
     assert np.allclose(agent.ps.means[:, :2], where + pull, atol=1e-9)
 
 
+def test_a_label_both_hold_is_never_matched_again() -> None:
+    # Neighbour 2 holds our 11 where we hold 10, and its 5 far away: association looks
+    # only at the labels the other side lacks (our 10, its 5): nothing is matched to 10.
+    agent = Agent(agent_config(robot=1, iterations=1))
+    sense(agent, 0, nbrs=(2,), n_obs=0)
+    agent.ps = random_particles(n=25, m=2, seed=4, labels=np.tile(np.array([10, 11]), (25, 1)))
+    agent.ps.means[:] = np.array([[10.0, 0.0], [0.0, 10.0]])
+    agent.ps.covs[:] = 0.1 * np.eye(2)
+    theirs = random_particles(n=25, m=2, seed=6, labels=np.tile(np.array([11, 5]), (25, 1)))
+    theirs.means[:] = np.array([[10.06, 0.06], [-40.0, -40.0]])
+    theirs.covs[:] = 0.1 * np.eye(2)
+    msg = consensus_msg(theirs, sender=2, t=0, iteration=1, frame=agent.frame)
+    report_of(agent.handle(Received(CONSENSUS, 2, encode(msg)), 0.0))
+    assert {10, 11} <= set(agent.ps.labels[agent.ps.labels >= 0].tolist())
+    ten = agent.ps.labels == 10
+    assert np.allclose(agent.ps.means[ten], [10.0, 0.0], atol=1e-9)  # nothing fused in
+
+
 def test_the_single_method_never_communicates() -> None:
     agent = Agent(agent_config(method="single"))
     out = sense(agent, 0, nbrs=(2, 3))

@@ -27,7 +27,6 @@ from agents.global_association import (
     assignment,
     duplicate_slots,
     match_indices,
-    match_maps,
     relabel,
     unambiguous_pairs,
     unify,
@@ -298,19 +297,22 @@ def test_a_distance_that_is_not_finite_never_matches(compiled: bool,
 
 
 @pytest.mark.parametrize("compiled", [False, True])
-def test_match_maps_pairs_nearby_landmarks_one_to_one(compiled: bool) -> None:
+def test_matching_pairs_nearby_landmarks_one_to_one(compiled: bool) -> None:
     if compiled and not kernels.AVAILABLE:
         pytest.skip("numba is not installed")
     means_a = np.array([[0.0, 0.0], [10.0, 0.0], [50.0, 50.0]])
     means_b = np.array([[0.3, 0.1], [10.2, -0.1], [10.4, 0.2], [-30.0, 0.0]])
     covs_a, covs_b = np.tile(np.eye(2) * 0.1, (3, 1, 1)), np.tile(np.eye(2) * 0.1, (4, 1, 1))
-    pairs = match_maps(means_a, covs_a, np.array([1, 2, 3]), means_b, covs_b,
-                       np.array([11, 12, 13, 14]), 9.21, compiled)
-    assert sorted(map(tuple, pairs.tolist())) == [(1, 11), (2, 12)]
+    labels_a = np.array([1, 2, 3])
+
+    def pairs(labels_b: np.ndarray) -> list[list[int]]:
+        ia, ib = match_indices(means_a, covs_a, labels_a, means_b, covs_b, labels_b, 9.21,
+                               compiled)
+        return np.stack([labels_a[ia], labels_b[ib]], axis=1).tolist()
+
+    assert sorted(map(tuple, pairs(np.array([11, 12, 13, 14])))) == [(1, 11), (2, 12)]
     # Labels already shared are not matched again.
-    pairs = match_maps(means_a, covs_a, np.array([1, 2, 3]), means_b, covs_b,
-                       np.array([1, 12, 13, 14]), 9.21, compiled)
-    assert pairs.tolist() == [[2, 12]]
+    assert pairs(np.array([1, 12, 13, 14])) == [[2, 12]]
 
 
 def test_unify_takes_the_smaller_label_and_drops_duplicates() -> None:
