@@ -7,7 +7,9 @@ would depend on timing. Each agent publishes its report of t after its last mess
 t, on the same link, and the agent process subscribes to its neighbours' reports: so
 once every neighbour of t has reported t, all their messages of t are in, and the
 sensor data of t + 1 may go to the agent. The wait is bounded (``wait_s``, the
-consensus deadline) and skips neighbours that are not there.
+consensus deadline) and skips neighbours that are not there. A report can be lost on
+the way as any message can, so the process asks again for one that is late (``held``
+says since when it waits).
 """
 
 from __future__ import annotations
@@ -54,6 +56,14 @@ class SenseGate:
     def reported_since(self, t: int, robots: Iterable[int]) -> list[int]:
         """The robots of ``robots`` that have reported timestep ``t`` or a later one."""
         return [k for k in robots if self._reported.get(k, -1) >= t]
+
+    def held(self) -> tuple[int, float] | None:
+        """The timestep of the payload that waits first, and since when it waits; None
+        when none does (an unreadable payload does not wait)."""
+        if not self._pending or self._pending[0][1] is None:
+            return None
+        since, t, _ = self._pending[0]
+        return t, since
 
     def deadline(self) -> float | None:
         """When the first payload waiting goes through regardless, or None."""

@@ -29,7 +29,9 @@ It keeps its reports and answers queries for them (``History``), for a recorder 
 again mid-run. The agent also subscribes to its current neighbours' reports: sensor data
 of t + 1 waits in a ``SenseGate`` until each neighbour of t has reported t, so that all
 their messages of t are in first (Zenoh keeps one peer's messages in order, and the
-callbacks run in that order).
+callbacks run in that order). A neighbour's report that has not come for ``retry_s``
+is asked for again (a report lost on the way held the robot for the whole deadline,
+and its neighbours, waiting for its messages, with it).
 
 End: when the world's token vanishes (after the final timestep's reports, or because
 it died), the agent waits for the reports of its last neighbours (at most the
@@ -81,6 +83,7 @@ from protocol import (
 )
 from protocol.accounting import ANY, Ledger
 from protocol.bus import (
+    FROM,
     STOP_POLL_S,
     Bus,
     History,
@@ -167,6 +170,7 @@ class AgentProcess:
         # neighbours again for their messages of this timestep (copies are dropped).
         self.retry_s = retry_after(deadline_s)
         self._progress: tuple[int, int, float] = (-1, 0, 0.0)  # timestep, iteration, when
+        self._reports_asked = 0.0  # when this process last asked for late reports
 
     def run(self) -> None:
         """Serve until the world leaves, then publish the traffic. SIGINT and SIGTERM
@@ -207,7 +211,8 @@ class AgentProcess:
     def _serve_one(self) -> None:
         """Wait for the next event (or deadline) and handle it."""
         wake = min((d for d in (self.agent.deadline, self.gate.deadline(),
-                                self._retry_at(), self._leave_by()) if d is not None),
+                                self._retry_at(), self._reports_retry_at(),
+                                self._leave_by()) if d is not None),
                    default=time.monotonic() + STOP_POLL_S)
         ev = self.bus.next(min(max(wake - time.monotonic(), 0.0), STOP_POLL_S))
         if isinstance(ev, Incoming):
@@ -219,6 +224,7 @@ class AgentProcess:
             self._handle(Deadline())
         self._release_senses()
         self._retry_if_stalled()
+        self._ask_for_late_reports()
 
     def _done(self) -> bool:
         """The world has left, and so has every neighbour of the last timestep, or it
@@ -416,6 +422,36 @@ class AgentProcess:
                 log.info("robot %d: no progress at timestep %d, iteration %d for %.1f s; "
                          "asking robot %d again", self.robot, t, iteration, self.retry_s, k)
                 self._query(k, t)
+
+    def _late_reports(self) -> tuple[float, int, list[int]] | None:
+        """``(when, t, robots)``: the neighbours whose report of timestep t this process
+        waits for (for the sensor data the gate holds, or, once the world has left, of
+        the last timestep), and when to ask them again; None when it waits for none."""
+        held = self.gate.held()
+        if held is not None:
+            t, since = held[0] - 1, held[1]
+        elif self._world_gone_at is not None:
+            t, since = self._last_sense, self._world_gone_at
+        else:
+            return None
+        late = self.gate.unreported(t, self.inbox.neighbours_at(t), self._visible)
+        return (max(since, self._reports_asked) + self.retry_s, t, late) if late else None
+
+    def _reports_retry_at(self) -> float | None:
+        late = self._late_reports()
+        return None if late is None else late[0]
+
+    def _ask_for_late_reports(self) -> None:
+        now = time.monotonic()
+        late = self._late_reports()
+        if late is None or now < late[0]:
+            return
+        self._reports_asked = now
+        _, t, robots = late
+        for k in robots:
+            log.info("robot %d: no report of timestep %d from robot %d for %.1f s; asking "
+                     "again", self.robot, t, k, self.retry_s)
+            self.bus.query(agent_key(self.run_id, k, REPORT), REPORT, {FROM: str(t)})
 
     def _query(self, robot: int, since: int) -> None:
         log.debug("robot %d asks robot %d for its messages since timestep %d", self.robot,

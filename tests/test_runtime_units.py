@@ -33,6 +33,7 @@ from protocol.keys import (
     REPORT,
     SENSE,
     TRUTH,
+    WORLD,
     agent_key,
     alive_key,
     check_run,
@@ -487,3 +488,75 @@ def test_an_agent_behind_the_world_cuts_its_consensus_short() -> None:
     assert _reports(bus) == [(0, 1)]  # one iteration of three
     sent = [decode(p) for k, p in bus.puts if k == agent_key("test", 1, CONSENSUS)]
     assert [(m.KIND, m.t, m.iteration) for m in sent] == [("consensus", 0, 1), ("done", 0, 1)]
+
+
+# --- a neighbour's report lost on the way ----------------------------------------------
+
+
+class _QueryLog(_PutLog):
+    def __init__(self, run: str) -> None:
+        super().__init__(run)
+        self.queries: list[tuple[str, str, dict[str, str]]] = []
+
+    def query(self, key: str, channel: str, params: dict[str, str]) -> None:
+        self.queries.append((key, channel, params))
+
+
+def _asking_shell() -> tuple[process.AgentProcess, _QueryLog]:
+    """Robot 1 with neighbour 2 in sight, asking again after 0.05 s."""
+    bus = _QueryLog("test")
+    shell = process.AgentProcess(bus, agent_config(robot=1, iterations=3),  # type: ignore[arg-type]
+                                 deadline_s=10.0)
+    shell.retry_s = 0.05
+    shell._on_presence(Presence(AGENT, 2, True))
+    return shell, bus
+
+
+def _asked_for_reports(bus: _QueryLog) -> list[tuple[str, dict[str, str]]]:
+    return [(key, params) for key, channel, params in bus.queries if channel == REPORT]
+
+
+def _serve_for(shell: process.AgentProcess, seconds: float) -> None:
+    until = time.monotonic() + seconds
+    while time.monotonic() < until:
+        shell._serve_one()
+
+
+def test_an_agent_asks_again_for_the_report_its_next_sensor_data_waits_for() -> None:
+    """Such a loss held the robot's next timestep for the whole deadline (10 s in
+    lock-step), and its neighbour, waiting for its messages, with it."""
+    shell, bus = _asking_shell()
+    shell._on_incoming(_arrival(SENSE, 1, sensor_data(robot=1, t=0, nbrs=(2,))))
+    shell._release_senses()
+    shell._on_incoming(_arrival(SENSE, 1, sensor_data(robot=1, t=1, nbrs=(2,))))
+    state = consensus_msg(random_particles(25, 3), sender=2, t=0, iteration=1)
+    shell._on_incoming(_arrival(CONSENSUS, 2, state))
+    assert _reports(bus) == [(0, 1)]  # done with timestep 0; 1 waits for robot 2's report
+    held = shell.gate.held()
+    assert held is not None and held[0] == 1
+    started = time.monotonic()
+    shell._serve_one()  # it wakes up to ask
+    asked = (agent_key("test", 2, REPORT), {"from": "0"})
+    assert _asked_for_reports(bus) == [asked]
+    assert time.monotonic() - started < 0.15 and time.monotonic() - held[1] >= 0.05
+    shell._serve_one()
+    assert _asked_for_reports(bus) == [asked, asked]  # and again, 0.05 s later
+    assert time.monotonic() - held[1] >= 0.1
+    shell._on_incoming(_arrival(REPORT, 2, report_msg(sender=2, t=0)))  # the reply
+    shell._release_senses()
+    assert shell.agent.timestep == 1 and shell._late_reports() is None
+
+
+def test_an_agent_whose_world_has_left_asks_again_for_its_neighbours_last_reports() -> None:
+    shell, bus = _asking_shell()
+    shell._on_incoming(_arrival(SENSE, 1, sensor_data(robot=1, t=0, nbrs=(2,))))
+    shell._release_senses()
+    _serve_for(shell, 0.08)
+    assert _asked_for_reports(bus) == []  # the world is still there: nothing is late
+    shell._on_presence(Presence(WORLD, 0, False))
+    _serve_for(shell, 0.08)
+    asked = _asked_for_reports(bus)
+    assert asked and all(a == (agent_key("test", 2, REPORT), {"from": "0"}) for a in asked)
+    assert not shell._done()
+    shell._on_incoming(_arrival(REPORT, 2, report_msg(sender=2, t=0)))
+    assert shell._done()
