@@ -182,8 +182,6 @@ class AgentProcess:
         self.bus.answer(agent_key(run, self.robot, REPORT), self._answer_reports)
         self.bus.watch(AGENT)
         self.bus.watch(RECORDER)
-        self.bus.publish_on(agent_key(run, self.robot, CONSENSUS),
-                            agent_key(run, self.robot, REPORT))
         self.bus.announce(AGENT, self.robot)
         with signals_as_flag() as stopped:
             while not self._done() and not stopped():

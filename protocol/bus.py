@@ -341,24 +341,13 @@ class Bus:
 
         self._entities.append(self.session.declare_queryable(key, _direct(on_query)))
 
-    def publish_on(self, *keys: str) -> None:
-        """Declare the publishers of ``keys`` now, before the run needs them. A key's
-        first put declares it otherwise, which kept an agent's first consensus set
-        waiting 20-60 ms in a 32-robot run (16 robots linking up at once)."""
-        for key in keys:
-            self._publisher(key)
-
-    def _publisher(self, key: str) -> zenoh.Publisher:
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish ``payload`` on ``key`` (reliably; blocking or dropping under
+        congestion, as the bus was opened)."""
         pub = self._publishers.get(key)
         if pub is None:
             pub = self._publishers[key] = self.session.declare_publisher(
                 key, congestion_control=self._congestion)
-        return pub
-
-    def put(self, key: str, payload: bytes) -> None:
-        """Publish ``payload`` on ``key`` (reliably; blocking or dropping under
-        congestion, as the bus was opened)."""
-        pub = self._publisher(key)
         try:
             pub.put(payload)
         except zenoh.ZError as err:

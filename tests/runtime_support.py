@@ -57,8 +57,7 @@ def write_scenario(path: Path, robots: list[Robot], steps: int = 30, seed: int =
 class ScriptBus:
     """A bus of run ``run`` for a process shell under test, without a network: ``next``
     hands out ``events`` one per call (a number: nothing, for that many seconds), then
-    nothing; ``fetch`` answers ``fetched``; what is subscribed is kept in ``keys``, the
-    publishers declared ahead and the tokens announced in ``declared``, in order; what
+    nothing; ``fetch`` answers ``fetched``; what is subscribed is kept in ``keys``, what
     is published is dropped."""
 
     def __init__(self, run: str, events: Sequence[BusEvent | float],
@@ -67,25 +66,15 @@ class ScriptBus:
         self._events = deque(events)
         self._fetched = fetched
         self.keys: list[str] = []
-        self.declared: list[str] = []
 
     def subscribe(self, key: str, channel: str) -> None:
         self.keys.append(key)
 
-    def answer(self, key: str, respond: object) -> None:
-        pass
-
-    def take_requests(self, key: str, channel: str) -> None:
-        pass
-
     def watch(self, role: str) -> None:
         pass
 
-    def publish_on(self, *keys: str) -> None:
-        self.declared.extend(keys)
-
     def announce(self, role: str, ident: int) -> None:
-        self.declared.append(f"token of {role} {ident}")
+        pass
 
     def fetch(self, key: str, timeout_s: float) -> bytes:
         return self._fetched

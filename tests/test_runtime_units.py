@@ -413,24 +413,6 @@ def test_an_agent_opens_its_bus_to_drop_rather_than_block(
 # --- the world's publication ------------------------------------------------------------
 
 
-def test_the_world_and_an_agent_declare_their_publishers_before_they_show_up(
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    """Their first put of each key would declare it, in the middle of the run."""
-    bus = ScriptBus("ahead", [])
-    agent = process.AgentProcess(bus, agent_config(run="ahead", robot=3),  # type: ignore[arg-type]
-                                 deadline_s=1.0)
-    monkeypatch.setattr(agent, "_done", lambda: True)  # serve nothing
-    agent.run()
-    assert bus.declared == [agent_key("ahead", 3, CONSENSUS), agent_key("ahead", 3, REPORT),
-                            "token of agent 3"]
-    world = WorldProcess(World(load_scenario("paper"), "ahead"), Stepping(
-        realtime=False, rate=1.0, deadline_s=1.0, join_timeout_s=1.0, expect_recorder=False))
-    world.bus = bus = ScriptBus("ahead", [])  # type: ignore[assignment]
-    world._serve()
-    assert bus.declared == [*(robot_world_key("ahead", k, SENSE) for k in (1, 2, 3, 4)),
-                            world_key("ahead", TRUTH), "token of world 0"]
-
-
 class _PutLog(ScriptBus):
     def __init__(self, run: str) -> None:
         super().__init__(run, [])

@@ -209,8 +209,6 @@ class WorldProcess:
         self.bus.take_requests(control_key(run, "*"), CONTROL)
         self.bus.watch(AGENT)
         self.bus.watch(RECORDER)
-        self.bus.publish_on(*(robot_world_key(run, k, SENSE) for k in self.world.robot_ids),
-                            world_key(run, TRUTH))
         self.bus.announce(WORLD, WORLD_ID)
 
     def _answer_config(self, query: zenoh.Query) -> None:
