@@ -44,6 +44,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Protocol
 
+from agents import kernels
+
 log = logging.getLogger("cslam.run")
 
 STOP_GRACE_S = 10.0  # how long children may take to leave once the world is done
@@ -275,6 +277,10 @@ def _supervise(launch: Launch, children: Plan, watcher: Watcher | None
     batch = children.batch
     world = launch.start("the world", children.world, batch)
     recorder = launch.start("the recorder", children.recorder, batch)
+    if children.agents and kernels.AVAILABLE:
+        # Compile (or load) the kernels once here, while the world starts: on a cold
+        # cache 32 agents compiling them at once outlasted the world's join timeout.
+        kernels.warm_up()
     watched = [world] + [launch.start(f"agent {k}", argv, batch)
                          for k, argv in children.agents.items()]
     world_done: float | None = None

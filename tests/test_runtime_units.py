@@ -111,8 +111,13 @@ def test_a_child_started_for_a_lockstep_run_is_under_batch_scheduling() -> None:
 
 
 @pytest.mark.parametrize("batch", [True, False])
-def test_a_run_starts_every_child_as_its_plan_says(batch: bool) -> None:
+def test_a_run_starts_every_child_as_its_plan_says(batch: bool,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """The kernels are loaded (compiled, on a cold cache) once, before any agent starts:
+    32 agents compiling them at once outlasted the world's join timeout."""
     started: list[tuple[str, bool]] = []
+    monkeypatch.setattr(launcher.kernels, "AVAILABLE", True)
+    monkeypatch.setattr(launcher.kernels, "warm_up", lambda: started.append(("kernels", False)))
 
     class Launch:
         relay = None
@@ -125,8 +130,8 @@ def test_a_run_starts_every_child_as_its_plan_says(batch: bool) -> None:
     children = launcher.plan([1, 2], ["--scenario=x"], "r", Path("out"), 1.0, None,
                              progress=False, batch=batch)
     assert launcher._supervise(Launch(), children, None) == ([], False)  # type: ignore[arg-type]
-    assert started == [("world", batch), ("record", batch), ("agent", batch),
-                       ("agent", batch)]
+    assert started == [("world", batch), ("record", batch), ("kernels", False),
+                       ("agent", batch), ("agent", batch)]
 
 
 def test_keys_are_built_under_the_run_and_parsed_back() -> None:
