@@ -33,15 +33,49 @@ def _wrap_mod(a: float) -> float:
     """To [-pi, pi) as ``se2.wrap_angle`` computes it (a floored modulo)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
+# atan(t) = t sum_k (-t^2)^k / (2k + 1): for |t| <= tan(pi/16) the terms past k = 11 are
+# below 1e-19 of t, so twelve give atan to rounding.
+_ATAN_TERMS = 12
+_TAN_PI_16, _TAN_3PI_16 = math.tan(math.pi / 16), math.tan(3 * math.pi / 16)
+_TAN_PI_8 = math.tan(math.pi / 8)
+_ATAN_TAN_PI_8 = math.atan(_TAN_PI_8)  # pi / 8 as the rounded tangent has it
+
+@njit(cache=True, fastmath=True, inline="always")
+def _atan2(y: float, x: float) -> float:
+    """atan2 in [-pi, pi] to a few ulp, in arithmetic and selects alone, so that a loop
+    calling it vectorises (the C library's is a call per element): the angle of the
+    ratio of the smaller to the larger of |x| and |y| in [0, pi/4], moved by 0, pi/8 or
+    pi/4 to within pi/16 of zero, where the series converges fast; then unfolded into
+    the octant of (x, y). atan2(0, 0) is 0."""
+    ax, ay = abs(x), abs(y)
+    big, small = max(ax, ay), min(ax, ay)
+    t = small / max(big, 1e-300)
+    near_half = t > _TAN_3PI_16
+    near_eighth = (t > _TAN_PI_16) & ~near_half
+    centre = 1.0 if near_half else (_TAN_PI_8 if near_eighth else 0.0)
+    offset = math.pi / 4 if near_half else (_ATAN_TAN_PI_8 if near_eighth else 0.0)
+    u = (t - centre) / (1.0 + t * centre)
+    u2 = u * u
+    series = 1.0 / (2 * _ATAN_TERMS - 1)
+    for k in range(_ATAN_TERMS - 2, -1, -1):
+        series = 1.0 / (2 * k + 1) - u2 * series
+    a = offset + u * series
+    a = math.pi / 2 - a if ay > ax else a
+    a = math.pi - a if x < 0.0 else a
+    return -a if y < 0.0 else a
+
+@njit(cache=True, fastmath=True, inline="always")
+def _wrap_once(a: float) -> float:
+    """To [-pi, pi) by a whole number of turns, without a loop (for a vectorised loop)."""
+    return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
+
 @njit(cache=True, inline="always")
 def _innovation(dx: float, dy: float, sxx: float, sxy: float, syy: float, r00: float,
                 r01: float, r11: float) -> tuple[float, ...]:
     """For a landmark at (dx, dy) from the robot with covariance (sxx, sxy; sxy, syy):
     the predicted range r, the Jacobian H = (a, b; c, d) of range and bearing with
     respect to the landmark, det S and S^-1 = (i00, i01; i01, i11) of the innovation
-    covariance S = H Sigma H^T + R, as ``fastslam.observation_model`` computes them.
-    (``update_known`` keeps its own copy: inlined under its fastmath, this rounds
-    differently.)"""
+    covariance S = H Sigma H^T + R, as ``fastslam.observation_model`` computes them."""
     q = max(dx * dx + dy * dy, 1e-9)  # guard a landmark on top of the robot
     r = math.sqrt(q)
     a, b, c, d = dx / r, dy / r, -dy / q, dx / q
@@ -78,6 +112,106 @@ def predict(poses: np.ndarray, dts: np.ndarray, controls: np.ndarray,
                 th += g * dts[s]
         poses[i, 0], poses[i, 1], poses[i, 2] = x, y, _wrap(th)
 
+@njit(cache=True)
+def _slots_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
+                 labels: np.ndarray, counts: np.ndarray, width: int, obs: np.ndarray,
+                 ids: np.ndarray, r00: float, r01: float, r11: float, missing: np.ndarray
+                 ) -> tuple[np.ndarray, int]:
+    """The first half of ``update_known``: the slot of each observation's landmark in
+    each particle, (Z, N), -1 where there is none; a landmark a particle lacks is made
+    in its next free slot (slot -1 then: a new landmark is not updated), or, out of
+    free slots, marked in ``missing``. Returns the slots and the landmarks made."""
+    n, z_count = poses.shape[0], obs.shape[0]
+    slots = np.full((z_count, n), -1, dtype=np.int64)
+    created = 0
+    # Particles that share an ancestor keep a landmark in the same slot: try the
+    # slot the previous particle used before searching.
+    guess = np.zeros(z_count, dtype=np.int64)
+    # A new landmark's label is written after the particle's last observation: an id
+    # observed twice in a timestep makes two landmarks, as the numpy reference does.
+    new_slots, new_ids = np.empty(z_count, dtype=np.int64), np.empty(z_count, dtype=np.int64)
+    for i in range(n):
+        px, py, pth = poses[i, 0], poses[i, 1], poses[i, 2]
+        free, new = -1, 0  # the next free slot, found at the first new landmark
+        for j in range(z_count):
+            slot = guess[j]
+            if slot >= width or labels[i, slot] != ids[j]:
+                slot = -1
+                for c in range(width):
+                    if labels[i, c] == ids[j]:
+                        slot = c
+                        break
+            if slot >= 0:
+                guess[j] = slots[j, i] = slot
+                continue
+            if free < 0:
+                free = 0
+                while free < width and labels[i, free] >= 0:  # slots are a prefix
+                    free += 1
+            if free >= width:
+                missing[i, j] = True
+                continue
+            dist, th = obs[j, 0], pth + obs[j, 1]
+            co, si = math.cos(th), math.sin(th)
+            means[i, free, 0], means[i, free, 1] = px + dist * co, py + dist * si
+            # G R G^T, G = (cos, -r sin; sin, r cos) the Jacobian wrt (r, b)
+            g01, g11 = -dist * si, dist * co
+            e00, e01 = co * r00 + g01 * r01, co * r01 + g01 * r11
+            e10, e11 = si * r00 + g11 * r01, si * r01 + g11 * r11
+            covs[i, free, 0, 0] = e00 * co + e01 * g01
+            covs[i, free, 0, 1] = covs[i, free, 1, 0] = e00 * si + e01 * g11
+            covs[i, free, 1, 1] = e10 * si + e11 * g11
+            counts[i, free] = 1
+            new_slots[new], new_ids[new] = free, ids[j]
+            guess[j] = free
+            free += 1
+            new += 1
+        for k in range(new):
+            labels[i, new_slots[k]] = new_ids[k]
+        created += new
+    return slots, created
+
+@njit(cache=True, fastmath=True, inline="always")
+def _ekf_known(dx: np.ndarray, dy: np.ndarray, heading: np.ndarray, sxx: np.ndarray,
+               sxy: np.ndarray, syy: np.ndarray, z_r: float, z_b: float, r00: float,
+               r01: float, r11: float, step_x: np.ndarray, step_y: np.ndarray,
+               new_xx: np.ndarray, new_xy: np.ndarray, new_yy: np.ndarray,
+               maha: np.ndarray, det_s: np.ndarray) -> None:
+    """The EKF update of one observation (range ``z_r``, bearing ``z_b``) of a landmark
+    at (dx, dy) from each particle (of heading ``heading``) with covariance (sxx, sxy;
+    sxy, syy): the step of its mean, its new covariance (Joseph form), the Mahalanobis
+    term of the likelihood and det S. Every array (N,); inlined into ``update_known``,
+    where LLVM knows its arrays apart and vectorises the loop."""
+    for i in range(dx.shape[0]):
+        s_xx, s_xy, s_yy = sxx[i], sxy[i], syy[i]
+        r, a, b, c, d, det, i00, i01, i11 = _innovation(dx[i], dy[i], s_xx, s_xy, s_yy,
+                                                        r00, r01, r11)
+        u0, u1 = a * s_xx + b * s_xy, a * s_xy + b * s_yy  # H Sigma
+        w0, w1 = c * s_xx + d * s_xy, c * s_xy + d * s_yy
+        nu_r, nu = z_r - r, _wrap_once(z_b - _atan2(dy[i], dx[i]) + heading[i])
+        # K = Sigma H^T S^-1; Sigma H^T = (H Sigma)^T
+        k00 = u0 * i00 + w0 * i01
+        k01 = u0 * i01 + w0 * i11
+        k10 = u1 * i00 + w1 * i01
+        k11 = u1 * i01 + w1 * i11
+        step_x[i] = k00 * nu_r + k01 * nu
+        step_y[i] = k10 * nu_r + k11 * nu
+        # Joseph form: (I - K H) Sigma (I - K H)^T + K R K^T
+        a00 = 1.0 - (k00 * a + k01 * c)
+        a01 = -(k00 * b + k01 * d)
+        a10 = -(k10 * a + k11 * c)
+        a11 = 1.0 - (k10 * b + k11 * d)
+        t00, t01 = a00 * s_xx + a01 * s_xy, a00 * s_xy + a01 * s_yy
+        t10, t11 = a10 * s_xx + a11 * s_xy, a10 * s_xy + a11 * s_yy
+        new_xx[i] = t00 * a00 + t01 * a01 + k00 * (k00 * r00 + k01 * r01) \
+            + k01 * (k00 * r01 + k01 * r11)
+        new_xy[i] = t00 * a10 + t01 * a11 + k00 * (k10 * r00 + k11 * r01) \
+            + k01 * (k10 * r01 + k11 * r11)
+        new_yy[i] = t10 * a10 + t11 * a11 + k10 * (k10 * r00 + k11 * r01) \
+            + k11 * (k10 * r01 + k11 * r11)
+        maha[i] = i00 * nu_r * nu_r + 2.0 * i01 * nu_r * nu + i11 * nu * nu
+        det_s[i] = det
+
 @njit(cache=True, fastmath=True)
 def update_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
                         labels: np.ndarray, counts: np.ndarray, log_w: np.ndarray,
@@ -97,98 +231,51 @@ def update_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
     """
     n, z_count = poses.shape[0], obs.shape[0]
     missing = np.zeros((n, z_count), dtype=np.bool_)
-    updated = created = 0
+    slots, created = _slots_known(poses, means, covs, labels, counts, width, obs, ids,
+                                  r00, r01, r11, missing)
+    updated = 0
+    # Each observation updates its landmark in every particle at once (particles are
+    # independent, and each particle's observations still come in order): gathered into
+    # arrays over the particles, the EKF's arithmetic is one loop without calls or
+    # branches, which LLVM vectorises.
+    dx, dy, heading = np.empty(n), np.empty(n), np.empty(n)
+    sxx, sxy, syy = np.empty(n), np.empty(n), np.empty(n)
+    step_x, step_y, new_xx, new_xy, new_yy = (np.empty(n), np.empty(n), np.empty(n),
+                                              np.empty(n), np.empty(n))
+    maha, det = np.empty(n), np.empty(n)
+    quad, dets = np.zeros(n), np.ones(n)  # sums of Mahalanobis terms; products of det S
     log2pi2 = 2.0 * math.log(2.0 * math.pi)
-    # Particles that share an ancestor keep a landmark in the same slot: try the
-    # slot the previous particle used before searching.
-    guess = np.zeros(z_count, dtype=np.int64)
-    # A new landmark's label is written after the particle's last observation: an id
-    # observed twice in a timestep makes two landmarks, as the numpy reference does.
-    new_slots, new_ids = np.empty(z_count, dtype=np.int64), np.empty(z_count, dtype=np.int64)
-    for i in range(n):
-        px, py, pth = poses[i, 0], poses[i, 1], poses[i, 2]
-        quad, dets = 0.0, 1.0  # sum of Mahalanobis terms; product of det S (one log)
-        free, new = -1, 0  # the next free slot, found at the first new landmark
-        for j in range(z_count):
-            slot = guess[j]
-            if slot >= width or labels[i, slot] != ids[j]:
-                slot = -1
-                for c in range(width):
-                    if labels[i, c] == ids[j]:
-                        slot = c
-                        break
-            if slot < 0:
-                if free < 0:
-                    free = 0
-                    while free < width and labels[i, free] >= 0:  # slots are a prefix
-                        free += 1
-                if free >= width:
-                    missing[i, j] = True
-                    continue
-                dist, th = obs[j, 0], pth + obs[j, 1]
-                co, si = math.cos(th), math.sin(th)
-                means[i, free, 0], means[i, free, 1] = px + dist * co, py + dist * si
-                # G R G^T, G = (cos, -r sin; sin, r cos) the Jacobian wrt (r, b)
-                g01, g11 = -dist * si, dist * co
-                e00, e01 = co * r00 + g01 * r01, co * r01 + g01 * r11
-                e10, e11 = si * r00 + g11 * r01, si * r01 + g11 * r11
-                covs[i, free, 0, 0] = e00 * co + e01 * g01
-                covs[i, free, 0, 1] = covs[i, free, 1, 0] = e00 * si + e01 * g11
-                covs[i, free, 1, 1] = e10 * si + e11 * g11
-                counts[i, free] = 1
-                new_slots[new], new_ids[new] = free, ids[j]
-                guess[j] = free
-                free += 1
-                new += 1
+    for j in range(z_count):
+        z_r, z_b = obs[j, 0], obs[j, 1]
+        for i in range(n):
+            slot = slots[j, i]
+            if slot < 0:  # a harmless stand-in, not written back
+                dx[i], dy[i], heading[i] = 1.0, 0.0, 0.0
+                sxx[i], sxy[i], syy[i] = 1.0, 0.0, 1.0
                 continue
-            guess[j] = slot
+            dx[i] = means[i, slot, 0] - poses[i, 0]
+            dy[i] = means[i, slot, 1] - poses[i, 1]
+            heading[i] = poses[i, 2]
+            sxx[i], sxy[i], syy[i] = covs[i, slot, 0, 0], covs[i, slot, 0, 1], covs[i, slot, 1, 1]
+        _ekf_known(dx, dy, heading, sxx, sxy, syy, z_r, z_b, r00, r01, r11, step_x, step_y,
+                   new_xx, new_xy, new_yy, maha, det)
+        for i in range(n):
+            slot = slots[j, i]
+            if slot < 0:
+                continue
             updated += 1
-            dx, dy = means[i, slot, 0] - px, means[i, slot, 1] - py
-            q = max(dx * dx + dy * dy, 1e-9)
-            r = math.sqrt(q)
-            a, b, c_, d = dx / r, dy / r, -dy / q, dx / q  # H
-            sxx, sxy, syy = covs[i, slot, 0, 0], covs[i, slot, 0, 1], covs[i, slot, 1, 1]
-            u0, u1 = a * sxx + b * sxy, a * sxy + b * syy  # H Sigma
-            w0, w1 = c_ * sxx + d * sxy, c_ * sxy + d * syy
-            s00 = u0 * a + u1 * b + r00
-            s01 = u0 * c_ + u1 * d + r01
-            s11 = w0 * c_ + w1 * d + r11
-            det = s00 * s11 - s01 * s01
-            i00, i01, i11 = s11 / det, -s01 / det, s00 / det
-            nu_r = obs[j, 0] - r
-            nu_b = _wrap(obs[j, 1] - _wrap(math.atan2(dy, dx) - pth))
-            # K = Sigma H^T S^-1; Sigma H^T = (H Sigma)^T
-            k00 = u0 * i00 + w0 * i01
-            k01 = u0 * i01 + w0 * i11
-            k10 = u1 * i00 + w1 * i01
-            k11 = u1 * i01 + w1 * i11
-            means[i, slot, 0] += k00 * nu_r + k01 * nu_b
-            means[i, slot, 1] += k10 * nu_r + k11 * nu_b
-            # Joseph form: (I - K H) Sigma (I - K H)^T + K R K^T
-            a00 = 1.0 - (k00 * a + k01 * c_)
-            a01 = -(k00 * b + k01 * d)
-            a10 = -(k10 * a + k11 * c_)
-            a11 = 1.0 - (k10 * b + k11 * d)
-            t00, t01 = a00 * sxx + a01 * sxy, a00 * sxy + a01 * syy
-            t10, t11 = a10 * sxx + a11 * sxy, a10 * sxy + a11 * syy
-            n00 = t00 * a00 + t01 * a01 + k00 * (k00 * r00 + k01 * r01) \
-                + k01 * (k00 * r01 + k01 * r11)
-            n01 = t00 * a10 + t01 * a11 + k00 * (k10 * r00 + k11 * r01) \
-                + k01 * (k10 * r01 + k11 * r11)
-            n11 = t10 * a10 + t11 * a11 + k10 * (k10 * r00 + k11 * r01) \
-                + k11 * (k10 * r01 + k11 * r11)
-            covs[i, slot, 0, 0], covs[i, slot, 1, 1] = n00, n11
-            covs[i, slot, 0, 1] = covs[i, slot, 1, 0] = n01
-            quad += i00 * nu_r * nu_r + 2.0 * i01 * nu_r * nu_b + i11 * nu_b * nu_b
-            dets *= det
-            if dets < 1e-200 or dets > 1e200:  # keep the product in range
-                log_w[i] -= 0.5 * math.log(dets)
-                dets = 1.0
+            means[i, slot, 0] += step_x[i]
+            means[i, slot, 1] += step_y[i]
+            covs[i, slot, 0, 0], covs[i, slot, 1, 1] = new_xx[i], new_yy[i]
+            covs[i, slot, 0, 1] = covs[i, slot, 1, 0] = new_xy[i]
+            quad[i] += maha[i]
+            dets[i] *= det[i]
+            if dets[i] < 1e-200 or dets[i] > 1e200:  # keep the product in range
+                log_w[i] -= 0.5 * math.log(dets[i])
+                dets[i] = 1.0
             log_w[i] -= 0.5 * log2pi2
-        log_w[i] -= 0.5 * (quad + math.log(dets))
-        for k in range(new):
-            labels[i, new_slots[k]] = new_ids[k]
-        created += new
+    for i in range(n):
+        log_w[i] -= 0.5 * (quad[i] + math.log(dets[i]))
     top = log_w.max()
     total = 0.0
     for i in range(n):

@@ -8,13 +8,20 @@ BLAS routine, so this module lets that check fail, once, unless ``scipy.linalg``
 there already. All numba does with its answer is to let ``np.correlate`` and
 ``np.convolve`` loop instead of calling BLAS; ``np.dot`` and ``np.linalg`` still work
 in a kernel (numba imports ``scipy.linalg`` when it compiles one).
+
+It compiles with numpy's error model, not Python's: a float divided by zero gives an
+infinity or NaN, as in numpy, where Python's model tests every division for a zero
+divisor and raises. No kernel divides by zero on purpose (each guards what it divides
+by), and those tests kept LLVM from vectorising the kernels' loops: the default
+`cslam sim` took 9.9 s against 11.0 s, with the same results to the last digit.
 """
 
 from __future__ import annotations
 
 import sys
+from typing import Any
 
-from numba import njit
+from numba import njit as _numba_njit
 
 BLAS_MODULE = "scipy.linalg.cython_blas"
 
@@ -24,5 +31,12 @@ if "scipy.linalg" not in sys.modules and "numba.np.arraymath" not in sys.modules
         import numba.np.arraymath  # noqa: F401  (the check runs on its import)
     finally:
         del sys.modules[BLAS_MODULE]
+
+
+def njit(*args: Any, **options: Any) -> Any:
+    """``numba.njit`` with ``error_model="numpy"`` unless told otherwise."""
+    options.setdefault("error_model", "numpy")
+    return _numba_njit(*args, **options)
+
 
 __all__ = ["njit"]

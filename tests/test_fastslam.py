@@ -394,6 +394,27 @@ def test_compiled_kernels_give_the_numpy_reference_results(model: str, capacity:
         np.testing.assert_allclose(a.covs, b.covs, atol=1e-6)
 
 
+def test_the_compiled_atan2_agrees_with_the_c_library_to_a_few_ulp() -> None:
+    """The known-association update's own atan2 (vectorisable, where the C library's
+    is a call per element), over every octant and scale and at the axes."""
+    import math
+
+    from agents import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    atan2 = kernels.slam()._atan2
+    rng = np.random.default_rng(5)
+    points = [(float(y), float(x)) for scale in (1e-9, 1.0, 1e4)
+              for y, x in rng.normal(0, scale, (3000, 2))]
+    points += [(0.0, 0.0), (0.0, 2.0), (0.0, -2.0), (3.0, 0.0), (-3.0, 0.0), (1.0, 1.0),
+               (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (1e-300, 1.0), (1.0, 1e-300)]
+    points += [(math.sin(a), math.cos(a)) for a in np.linspace(-math.pi, math.pi, 1001)]
+    for y, x in points:
+        want = math.atan2(y, x)
+        assert abs(atan2(y, x) - want) <= 4 * np.spacing(abs(want)) + 1e-300, (y, x)
+
+
 def test_an_id_seen_twice_in_a_timestep_makes_two_landmarks_as_in_numpy() -> None:
     """The compiled known-association update creates both landmarks of a repeated id
     (it must not update the first with the second), as the numpy reference does."""

@@ -125,3 +125,19 @@ print('scipy.linalg' in sys.modules, dot(np.ones(3)), 'scipy.linalg' in sys.modu
 @pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
 def test_a_kernel_may_still_call_blas_which_then_brings_scipy_linalg() -> None:
     assert in_new_process(DOT) == ["False", "3.0", "True"]
+
+
+DIVIDE = """
+from protocol.jit import njit
+@njit(cache=False)
+def ratio(a, b):
+    return a / b
+print(ratio(1.0, 0.0), ratio(-1.0, 0.0), ratio(0.0, 0.0))
+"""
+
+
+@pytest.mark.skipif(not kernels.AVAILABLE, reason="numba is not installed")
+def test_kernels_divide_as_numpy_does_without_testing_each_divisor() -> None:
+    # Python's error model raises on a zero divisor, so numba tests every divisor, and
+    # those tests kept LLVM from vectorising the kernels' loops (protocol.jit).
+    assert in_new_process(DIVIDE) == ["inf", "-inf", "nan"]
