@@ -64,6 +64,37 @@ def _atan2(y: float, x: float) -> float:
     a = math.pi - a if x < 0.0 else a
     return -a if y < 0.0 else a
 
+# sin and cos of r in [-pi/4, pi/4] by their series: the terms past r^17 and r^18 are
+# below 1e-19, so these give both to rounding.
+_SIN_TERMS = tuple((-1.0) ** k / math.factorial(2 * k + 1) for k in range(9))
+_COS_TERMS = tuple((-1.0) ** k / math.factorial(2 * k) for k in range(10))
+# pi/2 in two parts, the first with 24 bits, so that k times it is exact for any k here.
+_HALF_PI_HI = float(np.float32(math.pi / 2))
+_HALF_PI_LO = math.pi / 2 - _HALF_PI_HI
+
+@njit(cache=True, fastmath=True, inline="always")
+def _sin_cos(a: float) -> tuple[float, float]:
+    """sin a and cos a in arithmetic and selects alone, so that a loop calling it
+    vectorises: a less the nearest multiple k of pi/2, the series there, and the
+    quadrant k mod 4. Within 5e-16 of the C library's for |a| below 10 (headings here
+    are within a turn or so); the error grows with |a| (4e-14 at 1000)."""
+    k = math.floor(a * (2.0 / math.pi) + 0.5)
+    r = (a - k * _HALF_PI_HI) - k * _HALF_PI_LO
+    r2 = r * r
+    sin_r = _SIN_TERMS[8]
+    for t in range(7, -1, -1):
+        sin_r = _SIN_TERMS[t] + r2 * sin_r
+    sin_r *= r
+    cos_r = _COS_TERMS[9]
+    for t in range(8, -1, -1):
+        cos_r = _COS_TERMS[t] + r2 * cos_r
+    quadrant = k - 4.0 * math.floor(k * 0.25)  # 0, 1, 2 or 3
+    sin_a = cos_r if quadrant == 1.0 else (-sin_r if quadrant == 2.0 else
+                                           (-cos_r if quadrant == 3.0 else sin_r))
+    cos_a = -sin_r if quadrant == 1.0 else (-cos_r if quadrant == 2.0 else
+                                            (sin_r if quadrant == 3.0 else cos_r))
+    return sin_a, cos_a
+
 @njit(cache=True, fastmath=True, inline="always")
 def _wrap_once(a: float) -> float:
     """To [-pi, pi) by a whole number of turns, without a loop (for a vectorised loop)."""
@@ -92,25 +123,34 @@ def predict(poses: np.ndarray, dts: np.ndarray, controls: np.ndarray,
                    noise: np.ndarray, sigma_v: float, sigma_turn: float,
                    wheelbase: float, bicycle: bool) -> None:
     """In place: each particle through every control step with its noise draw
-    (the same model as ``fastslam.integrate``).
+    (the same model as ``fastslam.integrate``). A control step moves all particles in
+    one loop, which LLVM vectorises (the sines and cosines are ``_sin_cos``'s).
 
     poses : (N, 3);  dts : (S,);  controls : (S, 2);  noise : (N, S, 2) standard normal
     """
-    for i in range(poses.shape[0]):
-        x, y, th = poses[i, 0], poses[i, 1], poses[i, 2]
-        for s in range(dts.shape[0]):
-            v = controls[s, 0] + sigma_v * noise[i, s, 0]
-            g = controls[s, 1] + sigma_turn * noise[i, s, 1]
-            step = v * dts[s]
+    n = poses.shape[0]
+    x, y, th = poses[:, 0].copy(), poses[:, 1].copy(), poses[:, 2].copy()
+    v, g = np.empty(n), np.empty(n)
+    for s in range(dts.shape[0]):
+        dt = dts[s]
+        for i in range(n):  # gathered: the noise of a step is strided
+            v[i] = controls[s, 0] + sigma_v * noise[i, s, 0]
+            g[i] = controls[s, 1] + sigma_turn * noise[i, s, 1]
+        for i in range(n):
+            step = v[i] * dt
             if bicycle:
-                x += step * math.cos(th + g)
-                y += step * math.sin(th + g)
-                th += step * math.sin(g) / wheelbase
+                sin_c, cos_c = _sin_cos(th[i] + g[i])
+                sin_g, _ = _sin_cos(g[i])
+                x[i] += step * cos_c
+                y[i] += step * sin_c
+                th[i] += step * sin_g / wheelbase
             else:
-                x += step * math.cos(th)
-                y += step * math.sin(th)
-                th += g * dts[s]
-        poses[i, 0], poses[i, 1], poses[i, 2] = x, y, _wrap(th)
+                sin_c, cos_c = _sin_cos(th[i])
+                x[i] += step * cos_c
+                y[i] += step * sin_c
+                th[i] += g[i] * dt
+    for i in range(n):
+        poses[i, 0], poses[i, 1], poses[i, 2] = x[i], y[i], _wrap(th[i])
 
 @njit(cache=True)
 def _slots_known(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,

@@ -415,6 +415,23 @@ def test_the_compiled_atan2_agrees_with_the_c_library_to_a_few_ulp() -> None:
         assert abs(atan2(y, x) - want) <= 4 * np.spacing(abs(want)) + 1e-300, (y, x)
 
 
+def test_the_compiled_sine_and_cosine_agree_with_the_c_library() -> None:
+    """The prediction's own sine and cosine (vectorisable), over the headings a
+    prediction meets, every quadrant's edges included."""
+    import math
+
+    from agents import kernels
+
+    if not kernels.AVAILABLE:
+        pytest.skip("numba is not installed")
+    sin_cos = kernels.slam()._sin_cos
+    angles = list(np.random.default_rng(6).uniform(-10.0, 10.0, 20000))
+    angles += [k * math.pi / 4 + d for k in range(-12, 13) for d in (0.0, 1e-12, -1e-12)]
+    for a in angles:
+        s, c = sin_cos(a)
+        assert abs(s - math.sin(a)) <= 5e-16 and abs(c - math.cos(a)) <= 5e-16, a
+
+
 def test_an_id_seen_twice_in_a_timestep_makes_two_landmarks_as_in_numpy() -> None:
     """The compiled known-association update creates both landmarks of a repeated id
     (it must not update the first with the second), as the numpy reference does."""
