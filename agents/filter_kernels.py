@@ -50,10 +50,10 @@ def _atan2(y: float, x: float) -> float:
     ax, ay = abs(x), abs(y)
     big, small = max(ax, ay), min(ax, ay)
     t = small / max(big, 1e-300)
-    near_half = t > _TAN_3PI_16
-    near_eighth = (t > _TAN_PI_16) & ~near_half
-    centre = 1.0 if near_half else (_TAN_PI_8 if near_eighth else 0.0)
-    offset = math.pi / 4 if near_half else (_ATAN_TAN_PI_8 if near_eighth else 0.0)
+    near_pi_4 = t > _TAN_3PI_16  # the angle is nearer pi/4 than pi/8
+    near_pi_8 = (t > _TAN_PI_16) & ~near_pi_4
+    centre = 1.0 if near_pi_4 else (_TAN_PI_8 if near_pi_8 else 0.0)
+    offset = math.pi / 4 if near_pi_4 else (_ATAN_TAN_PI_8 if near_pi_8 else 0.0)
     u = (t - centre) / (1.0 + t * centre)
     u2 = u * u
     series = 1.0 / (2 * _ATAN_TERMS - 1)
