@@ -11,9 +11,11 @@ in a kernel (numba imports ``scipy.linalg`` when it compiles one).
 
 It compiles with numpy's error model, not Python's: a float divided by zero gives an
 infinity or NaN, as in numpy, where Python's model tests every division for a zero
-divisor and raises. No kernel divides by zero on purpose (each guards what it divides
-by), and those tests kept LLVM from vectorising the kernels' loops: the default
-`cslam sim` took 9.9 s against 11.0 s, with the same results to the last digit.
+divisor, to raise. No kernel divides by zero on purpose (each guards what it divides
+by), and those tests keep LLVM from vectorising a loop that divides: the known-
+association update's EKF loop (``agents.filter_kernels._ekf_known``) took 86 µs
+with them against 54 µs without (100 particles, 12 observations). Every other
+kernel gives the same results to the last digit either way.
 """
 
 from __future__ import annotations
