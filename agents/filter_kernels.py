@@ -33,9 +33,17 @@ def _wrap_mod(a: float) -> float:
     """To [-pi, pi) as ``se2.wrap_angle`` computes it (a floored modulo)."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
+@njit(cache=True, fastmath=True, inline="always")
+def _series(terms: tuple[float, ...], x2: float) -> float:
+    """sum_k terms[k] x2^k, by Horner's rule (the series of ``_atan2`` and ``_sin_cos``)."""
+    total = terms[len(terms) - 1]
+    for k in range(len(terms) - 2, -1, -1):
+        total = terms[k] + x2 * total
+    return total
+
 # atan(t) = t sum_k (-t^2)^k / (2k + 1): for |t| <= tan(pi/16) the terms past k = 11 are
 # below 1e-19 of t, so twelve give atan to rounding.
-_ATAN_TERMS = 12
+_ATAN_TERMS = tuple((-1.0) ** k / (2 * k + 1) for k in range(12))
 _TAN_PI_16, _TAN_3PI_16 = math.tan(math.pi / 16), math.tan(3 * math.pi / 16)
 _TAN_PI_8 = math.tan(math.pi / 8)
 _ATAN_TAN_PI_8 = math.atan(_TAN_PI_8)  # pi / 8 as the rounded tangent has it
@@ -55,11 +63,7 @@ def _atan2(y: float, x: float) -> float:
     centre = 1.0 if near_pi_4 else (_TAN_PI_8 if near_pi_8 else 0.0)
     offset = math.pi / 4 if near_pi_4 else (_ATAN_TAN_PI_8 if near_pi_8 else 0.0)
     u = (t - centre) / (1.0 + t * centre)
-    u2 = u * u
-    series = 1.0 / (2 * _ATAN_TERMS - 1)
-    for k in range(_ATAN_TERMS - 2, -1, -1):
-        series = 1.0 / (2 * k + 1) - u2 * series
-    a = offset + u * series
+    a = offset + u * _series(_ATAN_TERMS, u * u)
     a = math.pi / 2 - a if ay > ax else a
     a = math.pi - a if x < 0.0 else a
     return -a if y < 0.0 else a
@@ -81,13 +85,7 @@ def _sin_cos(a: float) -> tuple[float, float]:
     k = math.floor(a * (2.0 / math.pi) + 0.5)
     r = (a - k * _HALF_PI_HI) - k * _HALF_PI_LO
     r2 = r * r
-    sin_r = _SIN_TERMS[8]
-    for t in range(7, -1, -1):
-        sin_r = _SIN_TERMS[t] + r2 * sin_r
-    sin_r *= r
-    cos_r = _COS_TERMS[9]
-    for t in range(8, -1, -1):
-        cos_r = _COS_TERMS[t] + r2 * cos_r
+    sin_r, cos_r = r * _series(_SIN_TERMS, r2), _series(_COS_TERMS, r2)
     quadrant = k - 4.0 * math.floor(k * 0.25)  # 0, 1, 2 or 3
     sin_a = cos_r if quadrant == 1.0 else (-sin_r if quadrant == 2.0 else
                                            (-cos_r if quadrant == 3.0 else sin_r))
@@ -97,7 +95,9 @@ def _sin_cos(a: float) -> tuple[float, float]:
 
 @njit(cache=True, fastmath=True, inline="always")
 def _wrap_once(a: float) -> float:
-    """To [-pi, pi) by a whole number of turns, without a loop (for a vectorised loop)."""
+    """To [-pi, pi) by a whole number of turns, without a loop or a call, for a
+    vectorised loop (``_wrap_mod``'s floored modulo calls ``fmod``, and ``_wrap`` loops;
+    the three round alike to within an ulp or two)."""
     return a - 2.0 * math.pi * math.floor((a + math.pi) / (2.0 * math.pi))
 
 @njit(cache=True, inline="always")
