@@ -262,7 +262,8 @@ def bytes_per_iteration(n: int) -> dict[str, int]:
 
 def codec_ms(n: int, rounds: int = 200) -> dict[str, float]:
     """Median ms per message of what each encoding costs the processes: full, encode
-    and decode; compact, a 10% delta made (with the sender's rebuild of what its
+    and decode, and the read of its routing header (``peek``, on every send and
+    receive); compact, a 10% delta made (with the sender's rebuild of what its
     receivers will hold) and encoded, and decoded and rebuilt by the receiver."""
     ex = Exchange.of(n)
     payload, delta = encode(ex.msg), encode(ex.delta())
@@ -274,6 +275,7 @@ def codec_ms(n: int, rounds: int = 200) -> dict[str, float]:
 
     steps: dict[str, Callable[[], object]] = {
         "full_encode": lambda: encode(ex.msg), "full_decode": lambda: decode(payload),
+        "peek": lambda: peek(payload),
         "compact_send": lambda: encode(ex.delta()), "compact_receive": receive}
     out = {}
     for name, step in steps.items():
@@ -550,8 +552,8 @@ def run_bench(quick: bool, result: dict[str, Any]) -> None:
     result["codec_ms"] = {str(n): codec_ms(n) for n in (25, 100)}
     for n, c in result["codec_ms"].items():
         print(f"ms per message, {n} particles: full encode {c['full_encode']:.3f}, decode "
-              f"{c['full_decode']:.3f}; compact 10% delta sent {c['compact_send']:.3f}, "
-              f"received {c['compact_receive']:.3f}", flush=True)
+              f"{c['full_decode']:.3f}, peek {c['peek']:.4f}; compact 10% delta sent "
+              f"{c['compact_send']:.3f}, received {c['compact_receive']:.3f}", flush=True)
     ratio = compact_bytes_ratio(150 if quick else None)
     result["compact_bytes_ratio"] = ratio["ratio"]
     result["compact"] = ratio

@@ -12,8 +12,8 @@ types, shapes or dtypes, non-finite numbers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
-from typing import Any
+from dataclasses import fields
+from typing import Any, NamedTuple
 
 import msgpack
 import numpy as np
@@ -149,8 +149,7 @@ def decode_body(cls: type, body: dict[str, Any]) -> Message:
     return msg
 
 
-@dataclass(frozen=True, slots=True)
-class Header:
+class Header(NamedTuple):
     """What ``peek`` reads of a message: ``t`` is -1 and ``iteration`` 0 where the kind
     has no such field."""
 
@@ -160,8 +159,11 @@ class Header:
     iteration: int
 
 
-_HEADER_FIELDS = ("kind", "sender", "t", "iteration")
-_HEADER_SET = frozenset(_HEADER_FIELDS)
+_HEADER_FIELDS = frozenset(("kind", "sender", "t", "iteration"))
+# How many header fields a message of each kind has (kind and sender, and t and
+# iteration where it has them): peek stops reading there.
+_HEADER_COUNT = {kind: 1 + len(names(cls) & _HEADER_FIELDS)
+                 for kind, cls in MESSAGE_TYPES.items()}
 # The header fields come first in what ``encode`` writes: peek reads them from the
 # payload's first bytes, and from the whole payload only if they are not all there.
 _PEEK_PREFIX = 512
@@ -174,15 +176,13 @@ def _header_fields(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     found: dict[str, Any] = {}
     unpacker = msgpack.Unpacker(raw=False, max_buffer_size=max(len(data), 1))
     unpacker.feed(data)
-    wanted = len(_HEADER_FIELDS)
+    wanted, unpack = len(_HEADER_FIELDS), unpacker.unpack
     for _ in range(unpacker.read_map_header()):
-        key = unpacker.unpack()
-        if key in _HEADER_FIELDS:
-            found[key] = unpacker.unpack()
-            if key == "kind":  # a kind without t or iteration has all its header sooner
-                cls = MESSAGE_TYPES.get(found[key]) if isinstance(found[key], str) else None
-                if cls is not None:
-                    wanted = 1 + len(names(cls) & _HEADER_SET)
+        key = unpack()
+        if key.__class__ is str and key in _HEADER_FIELDS:
+            value = found[key] = unpack()
+            if key == "kind" and value.__class__ is str:  # a kind without t or iteration
+                wanted = _HEADER_COUNT.get(value, wanted)  # has all its header sooner
             if len(found) == wanted:
                 break
         else:
@@ -207,6 +207,7 @@ def peek(payload: bytes | bytearray | memoryview) -> Header:
         raise ProtocolError(f"not a msgpack message: {type(err).__name__}") from None
     kind, sender = found.get("kind"), found.get("sender")
     t, iteration = found.get("t", -1), found.get("iteration", 0)
-    if not (isinstance(kind, str) and all(type(v) is int for v in (sender, t, iteration))):
+    if not (kind.__class__ is str and sender.__class__ is int and t.__class__ is int
+            and iteration.__class__ is int):
         raise ProtocolError("no readable kind, sender, t and iteration")
     return Header(kind, sender, t, iteration)

@@ -38,7 +38,7 @@ def test_the_codec_timings_time_deltas_that_the_receiver_rebuilds() -> None:
         assert delta.base_iteration == 1 and delta.ent_label.size == 25 * 10
         back = ex.peer.incoming(delta)
         np.testing.assert_allclose(back.means, ex.moved.means, atol=1e-4)
-    assert set(codec_ms(25, rounds=3)) == {"full_encode", "full_decode", "compact_send",
+    assert set(codec_ms(25, rounds=3)) == {"full_encode", "full_decode", "peek", "compact_send",
                                             "compact_receive"}
 
 

@@ -217,6 +217,10 @@ def test_peek_reads_the_routing_header_only() -> None:
     for bad in (b"", b"\x80", b"\x81\xa4kind\x01", bytes(64)):
         with pytest.raises(ProtocolError):
             peek(bad)
+    head = {"v": 1, "kind": "consensus", "sender": 4, "t": 9, "iteration": 7}
+    for field, value in (("sender", "4"), ("t", True), ("iteration", 7.0), ("kind", 1)):
+        with pytest.raises(ProtocolError, match="no readable"):
+            peek(msgpack.packb({**head, field: value}, use_bin_type=True))
 
 
 def test_peek_finds_header_fields_beyond_the_first_bytes() -> None:
