@@ -179,7 +179,7 @@ def _header_fields(data: bytes | bytearray | memoryview) -> dict[str, Any]:
     wanted, unpack = len(_HEADER_FIELDS), unpacker.unpack
     for _ in range(unpacker.read_map_header()):
         key = unpack()
-        if key.__class__ is str and key in _HEADER_FIELDS:
+        if key in _HEADER_FIELDS:  # map keys are str or bytes (strict_map_key)
             value = found[key] = unpack()
             if key == "kind" and value.__class__ is str:  # a kind without t or iteration
                 wanted = _HEADER_COUNT.get(value, wanted)  # has all its header sooner
