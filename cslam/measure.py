@@ -163,46 +163,63 @@ def _sense(robot: int, neighbours: list[int]) -> SensorData:
         final=False)
 
 
+class Group:
+    """A fully connected group of 1 + ``neighbours`` merged robots (``n`` particles
+    each, 100 shared landmarks, known association) kept iterating: ``round()`` hands
+    every agent the others' sets of the last iteration, once."""
+
+    def __init__(self, n: int, method: str, neighbours: int, seed: int = 3) -> None:
+        self.n, self.rng = n, np.random.default_rng(seed)
+        landmarks = self.rng.uniform(0, 100, (LANDMARKS, 2))
+        self.ids = list(range(1, neighbours + 2))
+        self.agents: dict[int, Agent] = {}
+        for k in self.ids:
+            a = Agent(paper_config(robot=k, particles=n, iterations=1000, tolerance=0.0,
+                                   association="known", method=method))
+            a.ps = mapped_particles(n, landmarks, self.rng)
+            a.ps.log_w = self.rng.normal(0, 1, n)
+            a.ps.normalise()
+            # Merged: each knows its frame in robot 1's, so it takes that frame at the
+            # first iteration (a fresh agent's frame is set by its first sensor data).
+            a.frames.add(k, 1, np.zeros(3))
+            self.agents[k] = a
+        self.outs = {k: a.handle(Received(SENSE, 0, encode(
+            _sense(k, [j for j in self.ids if j != k]))), 0.0) for k, a in self.agents.items()}
+
+    def nudge(self) -> None:
+        """Merged robots reach their average at once and stop (the tolerance): nudged
+        apart before every round, they go on iterating."""
+        for a in self.agents.values():
+            a.ps.log_w = a.ps.log_w + self.rng.normal(0.0, 0.1, self.n)
+            a.ps.normalise()
+
+    def round(self) -> None:
+        """One consensus iteration of every agent; RuntimeError if one stopped (a
+        measure would then time nothing)."""
+        new: dict[int, list] = {k: [] for k in self.ids}
+        for k, a in self.agents.items():
+            for j in self.ids:
+                if j != k:
+                    for s in self.outs[j]:
+                        if s.channel == CONSENSUS:
+                            new[k] += a.handle(Received(CONSENSUS, j, s.payload), 0.0)
+        self.outs = new
+        if not all(any(s.channel == CONSENSUS and peek(s.payload).kind == ConsensusMsg.KIND
+                       for s in out) for out in new.values()):
+            raise RuntimeError("the consensus stopped: the measure would time nothing")
+
+
 def consensus_local_ms(n: int, method: str, neighbours: int, rounds: int = 20) -> float:
     """Median time of one consensus iteration for one agent (its share of decoding,
     aligning, updating and encoding) in a fully connected group of 1 + ``neighbours``
-    merged robots with 100 shared landmarks."""
-    rng = np.random.default_rng(3)
-    landmarks = rng.uniform(0, 100, (LANDMARKS, 2))
-    ids = list(range(1, neighbours + 2))
-    agents = {}
-    for k in ids:
-        a = Agent(paper_config(robot=k, particles=n, iterations=1000, tolerance=0.0,
-                               association="known", method=method))
-        a.ps = mapped_particles(n, landmarks, rng)
-        a.ps.log_w = rng.normal(0, 1, n)
-        a.ps.normalise()
-        # Merged: each knows its frame in robot 1's, so it takes that frame at the
-        # first iteration (a fresh agent's frame is set by its first sensor data).
-        a.frames.add(k, 1, np.zeros(3))
-        agents[k] = a
-    outs = {k: a.handle(Received(SENSE, 0, encode(_sense(k, [j for j in ids if j != k]))), 0.0)
-            for k, a in agents.items()}
+    merged robots with 100 shared landmarks (``Group``)."""
+    group = Group(n, method, neighbours)
     times = []
     for _ in range(rounds):
-        # Merged robots reach their average at once and stop (the tolerance): nudged
-        # apart before every round, they go on iterating.
-        for a in agents.values():
-            a.ps.log_w = a.ps.log_w + rng.normal(0.0, 0.1, n)
-            a.ps.normalise()
+        group.nudge()
         started = time.perf_counter()
-        new: dict[int, list] = {k: [] for k in ids}
-        for k, a in agents.items():
-            for j in ids:
-                if j != k:
-                    for s in outs[j]:
-                        if s.channel == CONSENSUS:
-                            new[k] += a.handle(Received(CONSENSUS, j, s.payload), 0.0)
-        outs = new
-        times.append((time.perf_counter() - started) / len(ids))
-        if not all(any(s.channel == CONSENSUS and peek(s.payload).kind == ConsensusMsg.KIND
-                       for s in out) for out in outs.values()):
-            raise RuntimeError("the consensus stopped: the measure would time nothing")
+        group.round()
+        times.append((time.perf_counter() - started) / len(group.ids))
     return float(np.median(times) * 1e3)
 
 

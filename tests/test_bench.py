@@ -187,3 +187,38 @@ def test_a_bench_that_could_not_write_its_figures_stops_before_measuring(
                           capture_output=True, text=True, timeout=60)
     assert (done.returncode, done.stdout) == (2, "")  # nothing measured, nothing printed
     assert done.stderr == f"cslam: error: {line.format(tmp=tmp_path)}\n"
+
+
+SHARING = Path(__file__).parents[1] / "benchmarks" / "sharing.py"
+
+
+def test_the_sharing_benchmark_times_each_ring_process_per_round(tmp_path: Path) -> None:
+    out = tmp_path / "sharing.json"
+    done = subprocess.run([sys.executable, str(SHARING), "--counts", "1,3", "--rounds", "10",
+                           "--repeats", "1", "--cores", "1", "--json", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(out.read_text())
+    assert result["cores"] == 1 and result["rounds"] == 10
+    assert set(result["counts"]) == {"1", "3"}
+    assert result["counts"]["1"]["ratio"]["median"] == 1.0
+    assert result["counts"]["1"]["us_per_round"]["median"] > 50  # a round is some 0.3 ms
+    # Three processes take turns on the one core: each timed its own CPU only, not the
+    # others' rounds between its own (which would make it three times the figure).
+    assert result["counts"]["3"]["ratio"]["median"] < 2.4
+    lines = done.stdout.strip().splitlines()
+    assert lines[-1].startswith("  3 processes:") and "the 1-process figure" in lines[-1]
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--counts", "2,x"], "expected counts like 2,4,8"),
+    (["--counts", "0,2"], "must be >= 1"),
+    (["--rounds", "0"], "must be >= 1"),
+    (["--json", "/nonexistent-folder/s.json"], "no folder /nonexistent-folder"),
+])
+def test_the_sharing_benchmark_refuses_bad_arguments_in_one_line(
+        args: list[str], says: str) -> None:
+    done = subprocess.run([sys.executable, str(SHARING), *args], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 2
+    assert says in done.stderr.strip().splitlines()[-1] and "Traceback" not in done.stderr
