@@ -28,6 +28,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import queue
 import statistics
 import sys
 import time
@@ -82,21 +83,31 @@ def cpu_per_round(count: int, cores: list[int], rounds: int) -> float:
                     cores[r], k + 1, pipes[k][0], pipes[nxt][1], rounds, ready, results)))
         for p in procs:
             p.start()
-        for _ in procs:  # every group built before any round: start-up is not shared
-            ready.get()
+        collect(ready, procs)  # every group built before any round: start-up is not shared
         for ring in rings:
             pipes[ring[0]][1].send_bytes(b"t")
-        per_round = [results.get() for _ in procs]
+        per_round = collect(results, procs)
         for p in procs:
             p.join()
-        if any(p.exitcode for p in procs):
-            raise RuntimeError("a ring process failed (its error is above)")
     finally:
         for p in procs:
             if p.is_alive():
                 p.kill()
                 p.join()
     return statistics.median(per_round)
+
+
+def collect(q: Any, procs: list[Any], poll_s: float = 0.5) -> list[Any]:
+    """One item of ``q`` per process of ``procs``; RuntimeError as soon as one of them has
+    ended in error (it would never send its item, nor its ring pass the token on)."""
+    items: list[Any] = []
+    while len(items) < len(procs):
+        try:
+            items.append(q.get(timeout=poll_s))
+        except queue.Empty:
+            if any(p.exitcode for p in procs):
+                raise RuntimeError("a ring process failed (its error is above)") from None
+    return items
 
 
 def spread(values: list[float]) -> dict[str, float]:
@@ -128,6 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     cores = mine[: args.cores] if args.cores else mine
     if args.rounds < 1 or args.repeats < 1 or (args.cores is not None and args.cores < 1):
         p.error("--rounds, --repeats and --cores must be >= 1")
+    if args.cores is not None and args.cores > len(mine):
+        p.error(f"--cores {args.cores}: this process may run on {len(mine)} core(s)")
     if args.json is not None:
         from cslam.bench import writable
         from cslam.cli import UserError

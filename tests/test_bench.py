@@ -6,6 +6,7 @@ import argparse
 import json
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -214,6 +215,7 @@ def test_the_sharing_benchmark_times_each_ring_process_per_round(tmp_path: Path)
     (["--counts", "2,x"], "expected counts like 2,4,8"),
     (["--counts", "0,2"], "must be >= 1"),
     (["--rounds", "0"], "must be >= 1"),
+    (["--cores", "99"], "--cores 99: this process may run on"),
     (["--json", "/nonexistent-folder/s.json"], "no folder /nonexistent-folder"),
 ])
 def test_the_sharing_benchmark_refuses_bad_arguments_in_one_line(
@@ -222,3 +224,29 @@ def test_the_sharing_benchmark_refuses_bad_arguments_in_one_line(
                           text=True, timeout=60)
     assert done.returncode == 2
     assert says in done.stderr.strip().splitlines()[-1] and "Traceback" not in done.stderr
+
+
+def test_the_sharing_benchmark_stops_when_a_ring_process_fails() -> None:
+    import importlib.util
+    import multiprocessing as mp
+
+    spec = importlib.util.spec_from_file_location("sharing", SHARING)
+    assert spec is not None and spec.loader is not None
+    sharing = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sharing)
+    ctx = mp.get_context("spawn")
+    dead = ctx.Process(target=sys.exit, args=(3,))
+    dead.start()
+    raised: list[Exception] = []
+
+    def wait() -> None:
+        try:
+            sharing.collect(ctx.Queue(), [dead], poll_s=0.05)
+        except RuntimeError as err:
+            raised.append(err)
+
+    waiter = threading.Thread(target=wait, daemon=True)  # a broken one would wait for ever
+    waiter.start()
+    waiter.join(30)
+    dead.join()
+    assert raised and "a ring process failed" in str(raised[0])
