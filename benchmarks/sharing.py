@@ -18,8 +18,10 @@ processes of the CPU per round, as median [min, max] over the repeats, and its r
 the smallest K's within each repeat (the repeats go round the counts in turn, so that
 the machine's drift falls on each alike).
 
-This bounds what `cslam run` can do on the machine: at 32 robots on 2 cores the same
-agent work costs as much more as it does here at K = 32, whatever the runtime does.
+That growth is the machine's, and `cslam run` pays it whatever its runtime does: on a
+2-core machine where a round cost 2.16 times as much at K = 32 as at K = 4, an agent's
+main thread took 1.5-1.6 times the CPU per timestep among 32 robots as among 4 for the
+same work (the README, under "Benchmarks").
 """
 
 from __future__ import annotations
