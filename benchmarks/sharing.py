@@ -157,7 +157,11 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(args.repeats):
         this = {}
         for k in args.counts:
-            this[k] = cpu_per_round(k, cores, args.rounds)
+            try:
+                this[k] = cpu_per_round(k, cores, args.rounds)
+            except RuntimeError as err:
+                print(f"{p.prog}: {k} processes: {err}", file=sys.stderr)
+                return 1
             runs[k].append(this[k])
             ratios[k].append(this[k] / this[args.counts[0]])
             print(f"  repeat {i + 1}: {k:3d} processes {this[k] * 1e6:7.0f} us", flush=True)

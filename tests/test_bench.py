@@ -226,14 +226,20 @@ def test_the_sharing_benchmark_refuses_bad_arguments_in_one_line(
     assert says in done.stderr.strip().splitlines()[-1] and "Traceback" not in done.stderr
 
 
-def test_the_sharing_benchmark_stops_when_a_ring_process_fails() -> None:
+def _sharing_module() -> Any:
     import importlib.util
-    import multiprocessing as mp
 
     spec = importlib.util.spec_from_file_location("sharing", SHARING)
     assert spec is not None and spec.loader is not None
     sharing = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(sharing)
+    return sharing
+
+
+def test_the_sharing_benchmark_stops_when_a_ring_process_fails() -> None:
+    import multiprocessing as mp
+
+    sharing = _sharing_module()
     ctx = mp.get_context("spawn")
     dead = ctx.Process(target=sys.exit, args=(3,))
     dead.start()
@@ -250,3 +256,17 @@ def test_the_sharing_benchmark_stops_when_a_ring_process_fails() -> None:
     waiter.join(30)
     dead.join()
     assert raised and "a ring process failed" in str(raised[0])
+
+
+def test_a_failed_ring_ends_the_sharing_benchmark_in_one_line(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    sharing = _sharing_module()
+
+    def failing(count: int, cores: list[int], rounds: int) -> float:
+        raise RuntimeError("a ring process failed (its error is above)")
+
+    monkeypatch.setattr(sharing, "cpu_per_round", failing)
+    assert sharing.main(["--counts", "2", "--repeats", "1"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["benchmarks/sharing.py: 2 processes: a ring process failed (its error is "
+                   "above)"]
