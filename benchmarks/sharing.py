@@ -10,16 +10,16 @@ process pinned to its ring's core. A token goes round each ring through pipes; o
 token a process runs one consensus round of two merged robots of its own
 (``cslam.measure.Group``: 25 particles, 100 landmarks, posterior, both agents decoding,
 fusing and encoding, some 0.3 ms), then passes the token on: the lock-step of `cslam
-run`, where the agents compute in turn. Each process times its own CPU over its rounds
-(after ``WARM_ROUNDS``), so the work of a round never changes; what grows with K is what
-that work costs once the others have run between two of its turns (its caches and
-TLB entries refilled from memory). The table gives, per K, the median over the
-processes of the CPU per round, as median [min, max] over the repeats, and its ratio to
-the smallest K's within each repeat (the repeats go round the counts in turn, so that
-the machine's drift falls on each alike).
+run`, where the agents compute in turn. Each process times its own CPU in its rounds
+(after ``WARM_ROUNDS``; not the wait for the token, nor ``Group.nudge``), so the work
+of a round never changes; what grows with K is what that work costs once the others
+have run between two of its turns (its caches and TLB entries refilled from memory).
+The table gives, per K, the median over the processes of the CPU per round, as median
+[min, max] over the repeats, and its ratio to the smallest K's within each repeat (the
+repeats go round the counts in turn, so that the machine's drift falls on each alike).
 
 That growth is the machine's, and `cslam run` pays it whatever its runtime does: on a
-2-core machine where a round cost 2.16 times as much at K = 32 as at K = 4, an agent's
+2-core machine where a round cost 2.0 times as much at K = 32 as at K = 4, an agent's
 main thread took 1.5-1.6 times the CPU per timestep among 32 robots as among 4 for the
 same work (the README, under "Benchmarks").
 """
@@ -41,6 +41,10 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from cslam.bench import writable  # noqa: E402
+from cslam.cli import UserError  # noqa: E402
+from cslam.measure import shown, stats  # noqa: E402
+
 WARM_ROUNDS = 30  # not timed: the first rounds of a process fault in its memory
 PARTICLES = 25
 
@@ -58,15 +62,17 @@ def member(cpu: int, seed: int, inbox: Connection, outbox: Connection, rounds: i
         kernels.warm_up()
     group = Group(PARTICLES, "posterior", 1, seed)
     ready.put(seed)
-    started = 0.0
+    spent = 0.0
     for i in range(WARM_ROUNDS + rounds):
         inbox.recv_bytes()
-        if i == WARM_ROUNDS:
-            started = time.process_time()
         group.nudge()
+        started = time.process_time()
         group.round()
+        if i >= WARM_ROUNDS:
+            spent += time.process_time() - started
+        group.check_going()
         outbox.send_bytes(b"t")
-    results.put((time.process_time() - started) / rounds)
+    results.put(spent / rounds)
 
 
 def cpu_per_round(count: int, cores: list[int], rounds: int) -> float:
@@ -112,10 +118,6 @@ def collect(q: Any, procs: list[Any], poll_s: float = 0.5) -> list[Any]:
     return items
 
 
-def spread(values: list[float]) -> dict[str, float]:
-    return {"median": statistics.median(values), "min": min(values), "max": max(values)}
-
-
 def counts_arg(text: str) -> list[int]:
     try:
         counts = sorted({int(x) for x in text.split(",")})
@@ -144,8 +146,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.cores is not None and args.cores > len(mine):
         p.error(f"--cores {args.cores}: this process may run on {len(mine)} core(s)")
     if args.json is not None:
-        from cslam.bench import writable
-        from cslam.cli import UserError
         try:
             writable(args.json, "--json")
         except UserError as err:
@@ -168,11 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, Any] = {"cores": len(cores), "rounds": args.rounds, "counts": {}}
     base = args.counts[0]
     for k in args.counts:
-        us = spread([v * 1e6 for v in runs[k]])
-        ratio = spread(ratios[k])
+        us, ratio = stats([v * 1e6 for v in runs[k]]), stats(ratios[k])
         out["counts"][str(k)] = {"us_per_round": us, "ratio": ratio}
-        print(f"{k:3d} processes: {us['median']:6.0f} us [{us['min']:.0f}, {us['max']:.0f}] "
-              f"per round, {ratio['median']:.2f} x [{ratio['min']:.2f}, {ratio['max']:.2f}] "
+        print(f"{k:3d} processes: {shown(us, ' us', 0)} per round, {shown(ratio, ' x', 2)} "
               f"the {base}-process figure", flush=True)
     if args.json is not None:
         args.json.write_text(json.dumps(out, indent=2))

@@ -194,8 +194,7 @@ class Group:
             a.ps.normalise()
 
     def round(self) -> None:
-        """One consensus iteration of every agent; RuntimeError if one stopped (a
-        measure would then time nothing)."""
+        """One consensus iteration of every agent."""
         new: dict[int, list] = {k: [] for k in self.ids}
         for k, a in self.agents.items():
             for j in self.ids:
@@ -204,8 +203,12 @@ class Group:
                         if s.channel == CONSENSUS:
                             new[k] += a.handle(Received(CONSENSUS, j, s.payload), 0.0)
         self.outs = new
+
+    def check_going(self) -> None:
+        """RuntimeError if an agent stopped iterating at the last round (a measure would
+        then time nothing); outside what a measure times."""
         if not all(any(s.channel == CONSENSUS and peek(s.payload).kind == ConsensusMsg.KIND
-                       for s in out) for out in new.values()):
+                       for s in out) for out in self.outs.values()):
             raise RuntimeError("the consensus stopped: the measure would time nothing")
 
 
@@ -220,6 +223,7 @@ def consensus_local_ms(n: int, method: str, neighbours: int, rounds: int = 20) -
         started = time.perf_counter()
         group.round()
         times.append((time.perf_counter() - started) / len(group.ids))
+        group.check_going()
     return float(np.median(times) * 1e3)
 
 

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from agents.agent import CONSENSUS
 from cslam import bench, measure
 from cslam.bench import scaling_figure
 from cslam.measure import (
@@ -270,3 +271,16 @@ def test_a_failed_ring_ends_the_sharing_benchmark_in_one_line(
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["benchmarks/sharing.py: 2 processes: a ring process failed (its error is "
                    "above)"]
+
+
+def test_a_group_whose_agent_sent_no_set_fails_its_check() -> None:
+    group = measure.Group(25, "posterior", 1)
+    for _ in range(3):  # nudged apart before each round, the agents go on
+        group.nudge()
+        group.round()
+        group.check_going()
+    # An agent whose last round sent no particle set (it stopped iterating) would leave
+    # the next rounds timing nothing.
+    group.outs[1] = [s for s in group.outs[1] if s.channel != CONSENSUS]
+    with pytest.raises(RuntimeError, match="the consensus stopped"):
+        group.check_going()
