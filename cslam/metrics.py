@@ -179,22 +179,31 @@ def aligned_map_error(est_world: np.ndarray, truth: np.ndarray, gate: float) -> 
     return rigid_fit_error(est_world[ei], truth[ti])
 
 
+def rigid_fit(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Points ``a`` moved by the rotation and translation that best align them with
+    their partners ``b`` (least squares; Umeyama's fit without scale, in the plane).
+
+    Parameters: ``a``, ``b`` shape (P, 2), P >= 1, row i of one the partner of row i of
+    the other. Returns shape (P, 2).
+    """
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    u, v = a - ca, b - cb
+    th = math.atan2(float((u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]).sum()),
+                    float((u * v).sum()))
+    c, s = math.cos(th), math.sin(th)
+    return (u @ np.array([[c, s], [-s, c]])) + cb
+
+
 def rigid_fit_error(a: np.ndarray, b: np.ndarray) -> float:
     """Mean distance of points ``a`` to their partners ``b`` after the rigid transform
-    of ``a`` that best aligns them (least squares). NaN below 3 pairs.
+    of ``a`` that best aligns them (``rigid_fit``). NaN below 3 pairs.
 
     Parameters: ``a``, ``b`` shape (P, 2), row i of one the partner of row i of the
     other.
     """
     if a.shape[0] < 3:
         return math.nan
-    ca, cb = a.mean(axis=0), b.mean(axis=0)
-    u, v = a - ca, b - cb
-    th = math.atan2(float((u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]).sum()),
-                    float((u * v).sum()))
-    c, s = math.cos(th), math.sin(th)
-    moved = (u @ np.array([[c, s], [-s, c]])) + cb
-    return float(np.hypot(*(moved - b).T).mean())
+    return float(np.hypot(*(rigid_fit(a, b) - b).T).mean())
 
 
 def position_error(est: np.ndarray, truth: np.ndarray) -> np.ndarray:

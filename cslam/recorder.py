@@ -34,6 +34,7 @@ from typing import Any, NamedTuple, Self, TextIO, get_type_hints
 
 import numpy as np
 
+from cslam.fairness import RPE_DELTAS_S, frame_segments, trajectory_figures
 from cslam.metrics import (
     aligned_map_error,
     ate_rmse,
@@ -75,6 +76,11 @@ METRICS_COLUMNS: tuple[str, ...] = Row._fields
 """Header of metrics.csv: DESIGN.md's 17 columns, then ``spurious`` and ``frame``."""
 
 MAP_COLUMNS = ("x", "y", "sxx", "sxy", "syy")
+MEAN_FIGURES = ("spurious", "ate_aligned_m", "ate_aligned_run_m", *(
+    f"rpe_{kind}_{d:g}s_{unit}" for d in RPE_DELTAS_S
+    for kind, unit in (("trans", "m"), ("rot", "deg"))))
+"""Per-robot figures of summary.json whose robot mean is in its totals too."""
+TUM_TIME_TOL_S = 1e-4  # a TUM line's time has 6 decimals; metrics.csv's 9 digits
 
 
 def _cell(v: object) -> str:
@@ -98,14 +104,43 @@ def _sort_tum(path: Path) -> None:
     path.write_text("".join(lines))
 
 
-def _read_rows(path: Path) -> list[Row]:
-    """The rows of a metrics.csv written before; a last line cut short (the writer was
-    killed in the middle of it) is removed from the file."""
+def _read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Times, shape (N,), and planar poses (x, y, yaw), shape (N, 3), of a TUM file
+    written by ``_tum_line`` (none if there is no file)."""
+    text = path.read_text() if path.exists() else ""
+    t = np.array([line.split() for line in text.splitlines()], dtype=float).reshape(-1, 8)
+    return t[:, 0], np.column_stack([t[:, 1], t[:, 2], 2.0 * np.arctan2(t[:, 6], t[:, 7])])
+
+
+def _cut_partial_line(path: Path) -> str:
+    """A file's text without a last line cut short (its writer was killed in the middle
+    of it), which is removed from the file too."""
     text = path.read_text()
     if not text.endswith("\n"):
         text = text[:text.rfind("\n") + 1]
         path.write_text(text)
-    lines = csv.reader(text.splitlines()[1:])
+    return text
+
+
+def _poses_at(tum: tuple[np.ndarray, np.ndarray], times: np.ndarray) -> np.ndarray:
+    """The poses of a TUM file (``_read_tum``, ascending times) at ``times`` (shape (T,)),
+    shape (T, 3), NaN where the file has none within ``TUM_TIME_TOL_S``."""
+    have, poses = tum
+    out = np.full((times.size, 3), np.nan)
+    if not have.size:
+        return out
+    after = np.clip(np.searchsorted(have, times), 0, have.size - 1)
+    before = np.clip(after - 1, 0, have.size - 1)
+    near = np.where(np.abs(have[after] - times) < np.abs(have[before] - times), after, before)
+    ok = np.abs(have[near] - times) <= TUM_TIME_TOL_S
+    out[ok] = poses[near[ok]]
+    return out
+
+
+def _read_rows(path: Path) -> list[Row]:
+    """The rows of a metrics.csv written before; a last line cut short (the writer was
+    killed in the middle of it) is removed from the file."""
+    lines = csv.reader(_cut_partial_line(path).splitlines()[1:])
     hints = get_type_hints(Row)
     kinds: dict[Any, Callable[[str], Any]] = {
         int: int, str: str, float: lambda v: float(v) if v else math.nan}
@@ -277,7 +312,6 @@ class Recorder:
         """
         if self._summary is not None:
             return self._summary
-        self._summary = self._build_summary(wall_s)
         for k, (_, start, rep) in self._final.items():
             table = np.column_stack([points_to_world(start, rep.map_means),
                                      covs_to_world(start, rep.map_covs)])
@@ -285,8 +319,6 @@ class Recorder:
                 w = csv.writer(f, lineterminator="\n")
                 w.writerow(MAP_COLUMNS)
                 w.writerows([_cell(float(v)) for v in line] for line in table)
-        (self.out_dir / "summary.json").write_text(
-            json.dumps(self._summary, indent=2, allow_nan=False) + "\n")
         self._metrics.close()
         self._events.close()
         for files in self._tum.values():
@@ -295,6 +327,10 @@ class Recorder:
         for k in self._tum_unsorted:
             _sort_tum(self.out_dir / "trajectories" / f"robot{k}.est.tum")
             _sort_tum(self.out_dir / "trajectories" / f"robot{k}.gt.tum")
+        # After the TUM files are complete: the frame-fair figures are computed from them.
+        self._summary = self._build_summary(wall_s)
+        (self.out_dir / "summary.json").write_text(
+            json.dumps(self._summary, indent=2, allow_nan=False) + "\n")
         return self._summary
 
     # ------------------------------------------------------------------ internals
@@ -410,8 +446,12 @@ class Recorder:
     def _tum_files(self, k: int) -> tuple[TextIO, TextIO]:
         if k not in self._tum:
             d = self.out_dir / "trajectories"
-            self._tum[k] = ((d / f"robot{k}.est.tum").open(self._mode),
-                            (d / f"robot{k}.gt.tum").open(self._mode))
+            paths = (d / f"robot{k}.est.tum", d / f"robot{k}.gt.tum")
+            if self._mode == "a":
+                for path in paths:
+                    if path.exists():
+                        _cut_partial_line(path)
+            self._tum[k] = (paths[0].open(self._mode), paths[1].open(self._mode))
         return self._tum[k]
 
     def _link_events(self, gt: GroundTruth) -> None:
@@ -438,6 +478,23 @@ class Recorder:
         return _finite(aligned_map_error(points_to_world(start, rep.map_means),
                                          self._info.landmarks, self._info.match_gate))
 
+    def _trajectory_figures(self, k: int, rows: list[Row]) -> dict[str, Any]:
+        """Robot k's frame-fair figures (``cslam.fairness.trajectory_figures``) from its
+        TUM files, and the timestep of its last frame change (None if it never changed)."""
+        rows = sorted(rows, key=lambda r: r.timestep)
+        times = np.array([r.time for r in rows], dtype=float)
+        frames = np.array([r.frame for r in rows], dtype=np.int64)
+        d = self.out_dir / "trajectories"
+        est = _poses_at(_read_tum(d / f"robot{k}.est.tum"), times)
+        ref = _poses_at(_read_tum(d / f"robot{k}.gt.tum"), times)
+        figures: dict[str, Any] = {name: _finite(v) for name, v in
+                                   trajectory_figures(times, est, ref, frames).items()}
+        seg = frame_segments(frames)
+        changed = np.flatnonzero(seg == seg[-1])[0] if seg.size and seg[-1] else None
+        figures["last_frame_change_step"] = rows[changed].timestep if changed is not None \
+            else None
+        return figures
+
     def _build_summary(self, wall_s: float | None) -> dict[str, Any]:
         info = self._info  # rows exist only once the world info is in
         n_landmarks = len(info.landmarks) if info is not None else 0
@@ -463,6 +520,7 @@ class Recorder:
                 "bytes_recv": recv,
                 "spurious": last.spurious if last else None,
                 "bytes_per_step": (sent + recv) / len(rows) if rows else None,
+                **self._trajectory_figures(k, rows),
             }
         per = list(robots.values())
         totals: dict[str, Any] = {
@@ -471,6 +529,7 @@ class Recorder:
             "map_error_aligned_m": _mean_finite([r["map_error_aligned_m"] for r in per]),
             "ate_rmse_m": _mean_finite([r["ate_rmse_m"] for r in per]),
             "coverage": _mean_finite([r["coverage"] for r in per]),
+            **{key: _mean_finite([r[key] for r in per]) for key in MEAN_FIGURES},
             "bytes_sent": sum(r["bytes_sent"] for r in per),
             "bytes_recv": sum(r["bytes_recv"] for r in per),
             "steps": len(self._rows_at),

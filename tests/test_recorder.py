@@ -261,7 +261,22 @@ def test_summary(recorded: tuple[Path, dict]) -> None:
     assert list(r1) == ["map_error_m", "map_rmse_m", "map_error_aligned_m", "ate_rmse_m",
                         "coverage", "full_coverage_step", "compute_ms_median",
                         "wait_ms_median", "bytes_sent", "bytes_recv", "spurious",
-                        "bytes_per_step"]
+                        "bytes_per_step", "ate_aligned_m", "ate_aligned_run_m",
+                        "rpe_trans_1s_m", "rpe_rot_1s_deg", "rpe_trans_10s_m",
+                        "rpe_rot_10s_deg", "last_frame_change_step"]
+    # Robot 1 never changed frame: both aligned ATEs are the fit of its 3 positions,
+    # (10, 20), (10, 21), (10, 25) to (10, 20), (10, 24), (13, 29) (centred sums of
+    # squares 14 and 140/3, cross terms -9 and 23). Robot 2 changed frame at t = 1, its
+    # last row: one position is too few after it; over the run, two estimates 4 m apart
+    # fit to one true position are 2 m off each. 0.2 s of run: no RPE pairs.
+    ate_1 = math.sqrt((14 + 140 / 3 - 2 * math.sqrt(9**2 + 23**2)) / 3)
+    fair_1 = {"ate_aligned_m": ate_1, "ate_aligned_run_m": ate_1, "rpe_trans_1s_m": None,
+              "rpe_rot_1s_deg": None, "rpe_trans_10s_m": None, "rpe_rot_10s_deg": None,
+              "last_frame_change_step": None}
+    fair_2 = {**fair_1, "ate_aligned_m": None, "ate_aligned_run_m": 2.0,
+              "last_frame_change_step": 1}
+    assert {k: r1.pop(k) for k in fair_1} == pytest.approx(fair_1, abs=1e-9)
+    assert {k: r2.pop(k) for k in fair_2} == pytest.approx(fair_2, abs=1e-9)
     # Three matches: the aligned mean error is at most the (unaligned) RMSE, since a
     # least-squares alignment can only lower the RMSE; one match: none.
     assert 0.0 <= r1.pop("map_error_aligned_m") <= r1["map_rmse_m"]
@@ -282,6 +297,9 @@ def test_summary(recorded: tuple[Path, dict]) -> None:
     assert t == pytest.approx({
         "map_error_m": 0.05, "map_rmse_m": math.sqrt(0.03) / 2,
         "ate_rmse_m": (math.sqrt(34 / 3) + math.sqrt(8)) / 2, "coverage": 2.0,
+        "spurious": 0.0, "ate_aligned_m": ate_1, "ate_aligned_run_m": (ate_1 + 2.0) / 2,
+        "rpe_trans_1s_m": None, "rpe_rot_1s_deg": None, "rpe_trans_10s_m": None,
+        "rpe_rot_10s_deg": None,
         "bytes_sent": 1700, "bytes_recv": 1700, "steps": 3, "rows": 5, "unknown_reports": 0,
         "duplicate_reports": 0, "unmatched_reports": 0, "wall_s": 1.5}, abs=1e-9)
 
@@ -475,6 +493,7 @@ def test_a_resumed_recorder_appends_and_writes_no_row_twice(tmp_path: Path) -> N
         first.on_truth(TRUTHS[t])
         first.on_report(report(1, t, [0.0, 0.0, 0.0]))
     first._metrics.write("2,0.4,1,posterior,sin")  # killed in the middle of a row
+    first._tum[1][0].write("0.400000 10.0")  # and of a TUM line
     for f in (first._metrics, first._events, *first._tum[1]):
         f.close()  # as the kernel does for a killed process
     with Recorder(tmp_path, resume=True) as again:
@@ -489,3 +508,15 @@ def test_a_resumed_recorder_appends_and_writes_no_row_twice(tmp_path: Path) -> N
     assert summary["totals"]["rows"] == 3 and summary["totals"]["duplicate_reports"] == 1
     lines = (tmp_path / "metrics.csv").read_text().splitlines()
     assert lines[0] == HEADER and len(lines) == 4
+    # The figures computed from the TUM files cover the rows from before the resume.
+    with Recorder(tmp_path / "whole") as whole:
+        whole.on_world(world_info())
+        for t in (0, 1, 2):
+            whole.on_truth(TRUTHS[t])
+            whole.on_report(report(1, t, [0.0, 0.0, 0.0]))
+    for kind in ("est", "gt"):
+        assert ((tmp_path / f"trajectories/robot1.{kind}.tum").read_text()
+                == (tmp_path / f"whole/trajectories/robot1.{kind}.tum").read_text())
+    assert summary["robots"]["1"]["ate_aligned_m"] == pytest.approx(
+        whole.close()["robots"]["1"]["ate_aligned_m"])
+    assert summary["robots"]["1"]["ate_aligned_m"] > 0.1
