@@ -25,22 +25,22 @@ METHODS = ("single", "no-consensus", "weight", "posterior")
 FIGURES: dict[str, Callable[[dict], float]] = {}
 
 
-def _robot_mean(key: str) -> Callable[[dict], float]:
+def robot_mean(key: str) -> Callable[[dict], float]:
     def get(summary: dict) -> float:
         vals = [r[key] for r in summary["robots"].values() if r.get(key) is not None]
         return float(np.mean(vals)) if vals else math.nan
     return get
 
 
-FIGURES["map_error_m"] = _robot_mean("map_error_m")
-FIGURES["map_error_aligned_m"] = _robot_mean("map_error_aligned_m")
-FIGURES["ate_m"] = _robot_mean("ate_rmse_m")
-FIGURES["coverage"] = _robot_mean("coverage")
-FIGURES["full_coverage_step"] = _robot_mean("full_coverage_step")
+FIGURES["map_error_m"] = robot_mean("map_error_m")
+FIGURES["map_error_aligned_m"] = robot_mean("map_error_aligned_m")
+FIGURES["ate_m"] = robot_mean("ate_rmse_m")
+FIGURES["coverage"] = robot_mean("coverage")
+FIGURES["full_coverage_step"] = robot_mean("full_coverage_step")
 FIGURES["robots_full"] = lambda s: float(sum(
     r.get("full_coverage_step") is not None for r in s["robots"].values()))
-FIGURES["compute_ms"] = _robot_mean("compute_ms_median")
-FIGURES["bytes_per_step"] = _robot_mean("bytes_per_step")
+FIGURES["compute_ms"] = robot_mean("compute_ms_median")
+FIGURES["bytes_per_step"] = robot_mean("bytes_per_step")
 
 
 @dataclass(frozen=True, slots=True)
