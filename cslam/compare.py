@@ -41,6 +41,10 @@ FIGURES["robots_full"] = lambda s: float(sum(
     r.get("full_coverage_step") is not None for r in s["robots"].values()))
 FIGURES["compute_ms"] = robot_mean("compute_ms_median")
 FIGURES["bytes_per_step"] = robot_mean("bytes_per_step")
+FAIR_FIGURES = ("ate_aligned_m", "ate_aligned_run_m", "rpe_trans_1s_m", "rpe_rot_1s_deg",
+                "rpe_trans_10s_m", "rpe_rot_10s_deg", "spurious")
+"""The frame-fair figures (robot means of summary.json's), a table of their own."""
+FIGURES.update({name: robot_mean(name) for name in FAIR_FIGURES})
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,16 +133,26 @@ def write_table(rows: list[dict], out: Path) -> tuple[Path, Path]:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    head = ["method", "iterations", "seeds", *FIGURES]
+    paper = [name for name in FIGURES if name not in FAIR_FIGURES]
+    md_path.write_text(
+        "\n".join(_md_table(rows, paper)) + "\n\nFrame-fair figures (aligned ATE after "
+        "the last frame change and over the run, RPE at 1 s and 10 s, spurious "
+        "landmarks):\n\n" + "\n".join(_md_table(rows, FAIR_FIGURES))
+        + "\n\nValues: mean ± half-width of the 95% t-interval over seeds; (n) where "
+        "fewer seeds had a value.\n")
+    return csv_path, md_path
+
+
+def _md_table(rows: list[dict], names: Iterable[str]) -> list[str]:
+    """A markdown table: a line per row of ``table``'s, a column per figure in ``names``."""
+    names = list(names)
+    head = ["method", "iterations", "seeds", *names]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [str(r["method"]), str(r["iterations"]), str(r["seeds"])]
-        for name in FIGURES:
-            cells.append(_fmt(r[name], r[f"{name}_ci95"], r[f"{name}_n"], r["seeds"]))
+        cells += [_fmt(r[n], r[f"{n}_ci95"], r[f"{n}_n"], r["seeds"]) for n in names]
         lines.append("| " + " | ".join(cells) + " |")
-    md_path.write_text("\n".join(lines) + "\n\nValues: mean ± half-width of the 95% "
-                       "t-interval over seeds; (n) where fewer seeds had a value.\n")
-    return csv_path, md_path
+    return lines
 
 
 def _fmt(mean: float, half: float, n: int, seeds: int) -> str:

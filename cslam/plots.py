@@ -89,6 +89,13 @@ COMPARE_LABELS = {
     "robots_full": "robots with full coverage",
     "compute_ms": "compute per timestep, median (ms)",
     "bytes_per_step": "bytes per timestep per robot",
+    "ate_aligned_m": "ATE after the best SE(2) fit, since the last frame change (m)",
+    "ate_aligned_run_m": "ATE after the best SE(2) fit, whole run (m)",
+    "rpe_trans_1s_m": "RPE over 1 s, translation (m)",
+    "rpe_rot_1s_deg": "RPE over 1 s, rotation (°)",
+    "rpe_trans_10s_m": "RPE over 10 s, translation (m)",
+    "rpe_rot_10s_deg": "RPE over 10 s, rotation (°)",
+    "spurious": "spurious landmarks in the final map",
 }
 COMPARE_UNITS = {"bytes_per_step": "B"}
 

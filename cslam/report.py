@@ -132,6 +132,41 @@ def summary_table(runs: Sequence[Run]) -> list[str]:
     return _table(head, rows)
 
 
+FAIR_COLUMNS: tuple[tuple[str, str, int | None], ...] = (
+    ("ate_aligned_m", "aligned ATE (m)", 3),
+    ("ate_aligned_run_m", "aligned ATE, whole run (m)", 3),
+    ("rpe_trans_1s_m", "RPE 1 s (m)", 3),
+    ("rpe_rot_1s_deg", "RPE 1 s (°)", 2),
+    ("rpe_trans_10s_m", "RPE 10 s (m)", 3),
+    ("rpe_rot_10s_deg", "RPE 10 s (°)", 2),
+    ("spurious", "spurious", None),
+)
+"""The frame-fair table's columns: summary.json key, header, decimals (None: a count,
+whole for one robot, one decimal for a mean)."""
+
+
+def fair_table(runs: Sequence[Run]) -> list[str]:
+    """The markdown table of frame-fair figures, laid out as ``summary_table``; empty if
+    no run has them (runs without summary.json have none)."""
+    per_run = [[s for _, s in run.robot_summary().items()] for run in runs]
+    if not any(s.get(key) is not None for p in per_run for s in p
+               for key, _, _ in FAIR_COLUMNS):
+        return []
+
+    def row(name: str, stats: list[dict[str, Any]]) -> list[str]:
+        return [name, *(_num(_mean([s.get(key) for s in stats]),
+                             digits if digits is not None else int(len(stats) > 1))
+                        for key, _, digits in FAIR_COLUMNS)]
+
+    head = ["robot" if len(runs) == 1 else "run", *(h for _, h, _ in FAIR_COLUMNS)]
+    if len(runs) == 1:
+        items = list(runs[0].robot_summary().items())
+        rows = [row(k, [s]) for k, s in items] + [row("mean", per_run[0])]
+    else:
+        rows = [row(run.label, stats) for run, stats in zip(runs, per_run, strict=True)]
+    return _table(head, rows)
+
+
 def _link(path: Path, out: Path) -> str:
     return Path(os.path.relpath(path, out)).as_posix()
 
@@ -167,9 +202,18 @@ def markdown(runs: Sequence[Run], figures: list[tuple[str, Path]], out: Path) ->
              *summary_table(runs), "",
              "Map error and coverage are those of the last timestep; ATE is the position "
              "RMSE over the run; bytes are the consensus traffic, in total.", ""]
+    fair = fair_table(runs)
+    if fair:
+        lines += ["Frame-fair figures, which the anchor's drift at a robot's joining does "
+                  "not enter: ATE after the best SE(2) fit of the trajectory to the truth, "
+                  "over the run after the robot's last frame change and over the whole run; "
+                  "RMSE of the relative pose error over pose pairs 1 s and 10 s apart (none "
+                  "across a frame change); spurious landmarks of the final map.", "",
+                  *fair, ""]
     if not all(run.finished for run in runs):
         lines += ["Runs without summary.json did not finish: their figures come from "
-                  "metrics.csv, and the aligned map error is unknown.", ""]
+                  "metrics.csv, and the aligned map error and the frame-fair figures are "
+                  "unknown.", ""]
     lines += ["## Links and events", ""]
     lines += [f"- {run.label}: {_drops_text(run)}; {_events_text(run)}" for run in runs]
     lines += ["", "Link-drop periods are shaded in the figures.", "", "## Figures", ""]

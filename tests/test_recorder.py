@@ -424,9 +424,10 @@ def test_summary_table(recorded: tuple[Path, dict]) -> None:
     lines = {line.split("│")[1].strip(): line for line in text.splitlines()
              if line.count("│") > 2}
     cells1 = [c.strip() for c in lines["1"].split("│")[2:-1]]
-    assert cells1 == ["0.100", "0.173", "3.367", "3", "2", "2.0", "0.5", "1.5 kB", "200 B"]
+    assert cells1 == ["0.100", "0.173", "3.367", "1.938", "3", "2", "2.0", "0.5", "1.5 kB",
+                      "200 B"]
     cells2 = [c.strip() for c in lines["2"].split("│")[2:-1]]
-    assert cells2[:5] == ["0.000", "0.000", "2.828", "1", "-"]
+    assert cells2[:6] == ["0.000", "0.000", "2.828", "-", "1", "-"]
     totals = [c.strip() for c in lines["mean / total"].split("│")[2:-1]]
     assert totals[0] == "0.050" and totals[-2:] == ["1.7 kB", "1.7 kB"]
 

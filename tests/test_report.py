@@ -51,10 +51,14 @@ def figure_links(md: Path) -> list[Path]:
     return [md.parent / link for link in re.findall(r"!\[[^]]*\]\(([^)]+)\)", md.read_text())]
 
 
-def table_rows(md: Path) -> list[list[str]]:
-    """The rows of report.md's summary table (after its header)."""
+def table_rows(md: Path, which: int = 0) -> list[list[str]]:
+    """The rows (after the header) of a table of report.md's Summary section: the
+    summary table (0) or the frame-fair one (1)."""
     text = md.read_text().split("## Summary", 1)[1].split("\n## ", 1)[0]
-    lines = [line for line in text.splitlines() if line.startswith("|")][2:]
+    tables = [t for t in text.split("\n\n") if t.startswith("|")]
+    if which >= len(tables):
+        return []
+    lines = tables[which].splitlines()[2:]
     return [[c.strip() for c in line.strip("|").split("|")] for line in lines]
 
 
@@ -78,6 +82,16 @@ def test_report_of_one_run_writes_pngs_and_a_report_that_names_them(
     assert rows[0][1:5] == [f"{r1['map_error_m']:.3f}", f"{r1['map_error_aligned_m']:.3f}",
                             f"{r1['ate_rmse_m']:.3f}", str(r1["coverage"])]
     assert "1–2 at timesteps 5–9" in md.read_text()
+    fair = table_rows(md, 1)
+    assert [r[0] for r in fair] == ["1", "2", "mean"]
+    for row, k in zip(fair, ("1", "2"), strict=False):
+        r = summary["robots"][k]
+        assert row[1:] == [f"{r['ate_aligned_m']:.3f}", f"{r['ate_aligned_run_m']:.3f}",
+                           f"{r['rpe_trans_1s_m']:.3f}", f"{r['rpe_rot_1s_deg']:.2f}",
+                           "-", "-", str(r["spurious"])]  # 4 s of run: no 10 s pair
+    means = [float(x) for x in fair[2][1:3]]
+    assert means == pytest.approx([summary["totals"]["ate_aligned_m"],
+                                   summary["totals"]["ate_aligned_run_m"]], abs=1e-3)
 
 
 def test_overlay_of_two_runs_has_a_row_per_run(runs: tuple[Path, Path],
@@ -86,6 +100,11 @@ def test_overlay_of_two_runs_has_a_row_per_run(runs: tuple[Path, Path],
     md = write_report(list(runs), out)
     assert md == out / "report.md"
     assert [r[0] for r in table_rows(md)] == ["posterior-5 seed 1", "single seed 1"]
+    fair = table_rows(md, 1)
+    assert [r[0] for r in fair] == ["posterior-5 seed 1", "single seed 1"]
+    single = json.loads((runs[1] / "summary.json").read_text())["totals"]
+    assert float(fair[1][1]) == pytest.approx(single["ate_aligned_m"], abs=1e-3)
+    assert float(fair[1][7]) == pytest.approx(single["spurious"], abs=0.05)
     folders = re.findall(r"\| `([^`]+)` \|", md.read_text())
     assert [(md.parent / f).resolve() for f in folders] == [r.resolve() for r in runs]
     for path in figure_links(md):
@@ -135,6 +154,7 @@ def test_unfinished_run_is_reported_from_its_metrics(runs: tuple[Path, Path],
     md = write_report([run], run)
     assert "did not finish" in md.read_text()
     assert "aligned map error (m)" not in md.read_text()  # no such column
+    assert table_rows(md, 1) == []  # nor frame-fair figures
 
 
 def test_drop_periods_pair_drops_with_restores_and_merge_the_scenario_drops() -> None:
@@ -281,6 +301,28 @@ def test_compare_figures_one_png_per_figure_with_values(tmp_path: Path) -> None:
     for p in paths:
         assert_png(p)
     assert not (tmp_path / "cmp" / "compare_full_coverage_step.png").exists()
+
+
+def test_compare_md_has_a_table_of_the_frame_fair_figures(runs: tuple[Path, Path],
+                                                           tmp_path: Path) -> None:
+    from cslam.compare import FAIR_FIGURES, Cell, table, write_table
+
+    post, single = (json.loads((r / "summary.json").read_text()) for r in runs)
+    results = {Cell("posterior", 5, 1): post, Cell("posterior", 5, 2): post,
+               Cell("single", 5, 1): single}
+    rows = table(results)
+    assert rows[1]["method"] == "posterior" and rows[1]["seeds"] == 2
+    for name in FAIR_FIGURES:
+        vals = [r[name] for r in post["robots"].values() if r[name] is not None]
+        assert rows[1][name] == pytest.approx(np.mean(vals) if vals else math.nan,
+                                              nan_ok=True), name
+    _, md = write_table(rows, tmp_path)
+    tables = [t.splitlines() for t in md.read_text().split("\n\n") if t.startswith("|")]
+    assert len(tables) == 2
+    assert tables[1][0] == "| method | iterations | seeds | " + " | ".join(FAIR_FIGURES) + " |"
+    cells = [c.strip() for c in tables[1][2].strip("|").split("|")]
+    assert cells[:4] == ["single", "", "1", f"{single['totals']['ate_aligned_m']:.2f}"]
+    assert not set(FAIR_FIGURES) & set(tables[0][0].split(" | "))
 
 
 def test_compare_figures_of_baselines_only(tmp_path: Path) -> None:
