@@ -57,6 +57,7 @@ from agents.global_association import (
     unify,
     unshared,
 )
+from agents.mixture import landmark_mixture_covs, pose_mixture_cov
 from agents.particles import ParticleSet
 from agents.se2 import compose, inverse, mean_pose, pose_from_detection, wrap_angle
 from protocol import (
@@ -743,6 +744,7 @@ class Agent:
         b = ps.best()
         used = ps.labels[b] >= 0
         covs = ps.covs[b, used]
+        weights = ps.weights()
         peers = sorted(set(traffic.sent) | set(traffic.recv))
         nbrs = step.neighbours
         return unchecked(
@@ -763,4 +765,7 @@ class Agent:
             peer_ids=np.array(peers, dtype=np.int32),
             peer_bytes_sent=np.array([traffic.sent.get(p, 0) for p in peers], dtype=np.int64),
             peer_bytes_recv=np.array([traffic.recv.get(p, 0) for p in peers], dtype=np.int64),
-            rejected=self._rejected, rejections=tuple(self._rejections))
+            rejected=self._rejected, rejections=tuple(self._rejections),
+            pose_cov=pose_mixture_cov(ps.poses, weights, ps.poses[b]),
+            map_mix_covs=landmark_mixture_covs(ps.means, ps.covs, ps.labels, weights,
+                                               ps.labels[b, used], ps.means[b, used]))

@@ -42,8 +42,10 @@ FIGURES["robots_full"] = lambda s: float(sum(
 FIGURES["compute_ms"] = robot_mean("compute_ms_median")
 FIGURES["bytes_per_step"] = robot_mean("bytes_per_step")
 FAIR_FIGURES = ("ate_aligned_m", "ate_aligned_run_m", "rpe_trans_1s_m", "rpe_rot_1s_deg",
-                "rpe_trans_10s_m", "rpe_rot_10s_deg", "spurious")
-"""The frame-fair figures (robot means of summary.json's), a table of their own."""
+                "rpe_trans_10s_m", "rpe_rot_10s_deg", "spurious", "nees_pose",
+                "nees_pose_in95", "nees_landmarks", "nees_landmarks_in95")
+"""The frame-fair and consistency figures (robot means of summary.json's), a table of
+their own."""
 FIGURES.update({name: robot_mean(name) for name in FAIR_FIGURES})
 
 
@@ -137,7 +139,8 @@ def write_table(rows: list[dict], out: Path) -> tuple[Path, Path]:
     md_path.write_text(
         "\n".join(_md_table(rows, paper)) + "\n\nFrame-fair figures (aligned ATE after "
         "the last frame change and over the run, RPE at 1 s and 10 s, spurious "
-        "landmarks):\n\n" + "\n".join(_md_table(rows, FAIR_FIGURES))
+        "landmarks) and NEES (mean, and fraction in the 95% chi-square band):\n\n"
+        + "\n".join(_md_table(rows, FAIR_FIGURES))
         + "\n\nValues: mean ± half-width of the 95% t-interval over seeds; (n) where "
         "fewer seeds had a value.\n")
     return csv_path, md_path

@@ -96,6 +96,10 @@ COMPARE_LABELS = {
     "rpe_trans_10s_m": "RPE over 10 s, translation (m)",
     "rpe_rot_10s_deg": "RPE over 10 s, rotation (°)",
     "spurious": "spurious landmarks in the final map",
+    "nees_pose": "pose NEES, mean over timesteps (3 dof)",
+    "nees_pose_in95": "pose NEES in its 95% band, fraction of timesteps",
+    "nees_landmarks": "landmark NEES of the final map, mean (2 dof)",
+    "nees_landmarks_in95": "landmark NEES in its 95% band, fraction",
 }
 COMPARE_UNITS = {"bytes_per_step": "B"}
 

@@ -34,12 +34,14 @@ from typing import Any, NamedTuple, Self, TextIO, get_type_hints
 
 import numpy as np
 
+from cslam.consistency import nees, pose_nees, summarise, unique_to_matrix
 from cslam.fairness import RPE_DELTAS_S, frame_segments, trajectory_figures
 from cslam.metrics import (
     aligned_map_error,
     ate_rmse,
     covs_to_world,
     map_metrics,
+    match_landmarks,
     points_to_world,
     position_error,
     se2_to_world,
@@ -70,15 +72,18 @@ class Row(NamedTuple):
     msgs_recv: int
     spurious: int
     frame: int
+    nees_pose: float
 
 
 METRICS_COLUMNS: tuple[str, ...] = Row._fields
-"""Header of metrics.csv: DESIGN.md's 17 columns, then ``spurious`` and ``frame``."""
+"""Header of metrics.csv: DESIGN.md's 17 columns, then ``spurious``, ``frame`` and
+``nees_pose`` (empty where the report has no pose covariance or the truth is unknown)."""
 
 MAP_COLUMNS = ("x", "y", "sxx", "sxy", "syy")
 MEAN_FIGURES = ("spurious", "ate_aligned_m", "ate_aligned_run_m", *(
     f"rpe_{kind}_{d:g}s_{unit}" for d in RPE_DELTAS_S
-    for kind, unit in (("trans", "m"), ("rot", "deg"))))
+    for kind, unit in (("trans", "m"), ("rot", "deg"))), "nees_pose", "nees_pose_in95",
+    "nees_landmarks", "nees_landmarks_in95")
 """Per-robot figures of summary.json whose robot mean is in its totals too."""
 TUM_TIME_TOL_S = 1e-4  # a TUM line's time has 6 decimals; metrics.csv's 9 digits
 
@@ -396,7 +401,9 @@ class Recorder:
             coverage=mm.coverage,
             iterations=rep.iterations, compute_ms=rep.compute_ms, wait_ms=rep.wait_ms,
             bytes_sent=rep.bytes_sent, bytes_recv=rep.bytes_recv, msgs_sent=rep.msgs_sent,
-            msgs_recv=rep.msgs_recv, spurious=mm.spurious, frame=rep.frame)
+            msgs_recv=rep.msgs_recv, spurious=mm.spurious, frame=rep.frame,
+            nees_pose=pose_nees(pose, true_pose, start, rep.pose_cov)
+            if valid and rep.pose_cov.shape[0] == 3 else math.nan)
         self._csv.writerow([_cell(v) for v in row])
         self._metrics.flush()
         if self._on_row is not None:
@@ -495,6 +502,23 @@ class Recorder:
             else None
         return figures
 
+    def _nees(self, k: int, rows: list[Row]) -> dict[str, float | None]:
+        """Robot k's pose NEES (mean over its timesteps, fraction in the 95% band of 3
+        degrees of freedom) and that of its final map's matched landmarks (2 each),
+        mapped to the world as the map error is: from the true origin of its frame, not
+        aligned."""
+        pose = summarise(np.array([r.nees_pose for r in rows]), 3)
+        marks = (math.nan, math.nan)
+        if k in self._final and self._info is not None:
+            _, start, rep = self._final[k]
+            if rep.map_mix_covs.shape[0]:
+                est = points_to_world(start, rep.map_means)
+                ei, ti = match_landmarks(est, self._info.landmarks, self._info.match_gate)
+                covs = unique_to_matrix(covs_to_world(start, rep.map_mix_covs[ei]))
+                marks = summarise(nees(est[ei] - self._info.landmarks[ti], covs), 2)
+        return {"nees_pose": _finite(pose[0]), "nees_pose_in95": _finite(pose[1]),
+                "nees_landmarks": _finite(marks[0]), "nees_landmarks_in95": _finite(marks[1])}
+
     def _build_summary(self, wall_s: float | None) -> dict[str, Any]:
         info = self._info  # rows exist only once the world info is in
         n_landmarks = len(info.landmarks) if info is not None else 0
@@ -521,6 +545,7 @@ class Recorder:
                 "spurious": last.spurious if last else None,
                 "bytes_per_step": (sent + recv) / len(rows) if rows else None,
                 **self._trajectory_figures(k, rows),
+                **self._nees(k, rows),
             }
         per = list(robots.values())
         totals: dict[str, Any] = {

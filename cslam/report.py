@@ -140,6 +140,10 @@ FAIR_COLUMNS: tuple[tuple[str, str, int | None], ...] = (
     ("rpe_trans_10s_m", "RPE 10 s (m)", 3),
     ("rpe_rot_10s_deg", "RPE 10 s (°)", 2),
     ("spurious", "spurious", None),
+    ("nees_pose", "pose NEES", 1),
+    ("nees_pose_in95", "in 95%", 2),
+    ("nees_landmarks", "landmark NEES", 1),
+    ("nees_landmarks_in95", "in 95%", 2),
 )
 """The frame-fair table's columns: summary.json key, header, decimals (None: a count,
 whole for one robot, one decimal for a mean)."""
@@ -208,7 +212,10 @@ def markdown(runs: Sequence[Run], figures: list[tuple[str, Path]], out: Path) ->
                   "not enter: ATE after the best SE(2) fit of the trajectory to the truth, "
                   "over the run after the robot's last frame change and over the whole run; "
                   "RMSE of the relative pose error over pose pairs 1 s and 10 s apart (none "
-                  "across a frame change); spurious landmarks of the final map.", "",
+                  "across a frame change); spurious landmarks of the final map; NEES of "
+                  "the pose (mean over timesteps, 3 dof) and of the final map's matched "
+                  "landmarks (2 dof), with the fraction inside the 95% chi-square band.",
+                  "",
                   *fair, ""]
     if not all(run.finished for run in runs):
         lines += ["Runs without summary.json did not finish: their figures come from "

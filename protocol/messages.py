@@ -12,7 +12,7 @@ import importlib
 import importlib.util
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache
 from types import ModuleType
 from typing import Any, ClassVar
@@ -55,6 +55,15 @@ def frame_origin(frame: int) -> tuple[int, int]:
     """(robot, first timestep) of a frame id: its origin is that robot's true pose at
     its start (first timestep 0) or at the timestep before the first."""
     return frame % FRAME_STRIDE, frame // FRAME_STRIDE
+
+
+def optional_array(*dtypes: str, shape: tuple[int | str, ...]) -> Any:
+    """An array field that may be empty (every named dimension 0), as it is when a
+    message is built without it. The default is the constructor's: ``encode`` always
+    sends the field, and the decoders require it like any array."""
+    empty = tuple(0 if isinstance(d, str) else d for d in shape)
+    return field(default_factory=lambda: np.zeros(empty, dtype=dtypes[0]),
+                 metadata=array(*dtypes, shape=shape).metadata)
 
 
 def unchecked(cls: type[M], **values: Any) -> M:
@@ -357,6 +366,19 @@ class Report(Validated):
     peer_bytes_recv: np.ndarray = array(*I64, shape=("P",))
     rejected: int = scalar(int, low=0)
     rejections: tuple[str, ...] = strings()  # "sender: reason" per rejected message
+    # The particle mixture's covariances about the reported estimate (agents.mixture),
+    # for NEES; empty where not reported. pose_cov: (3, 3) over x, y, heading;
+    # map_mix_covs: sxx, sxy, syy per landmark of map_means.
+    pose_cov: np.ndarray = optional_array(*F64, shape=("S", 3))
+    map_mix_covs: np.ndarray = optional_array(*F64, shape=("Q", 3))
+
+    def check(self, dims: dict[str, int]) -> None:
+        if dims["S"] not in (0, 3):
+            raise ProtocolError(f"field 'pose_cov': shape ({dims['S']}, 3), expected (3, 3) "
+                                "or (0, 3)")
+        if dims["Q"] not in (0, dims["M"]):
+            raise ProtocolError(f"field 'map_mix_covs': {dims['Q']} rows, expected one per "
+                                f"landmark ({dims['M']}) or none")
 
 
 

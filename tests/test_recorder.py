@@ -27,7 +27,7 @@ from protocol.messages import GroundTruth, Report, WorldInfo
 HALF_PI = math.pi / 2
 HEADER = ("timestep,time,robot,method,mode,neighbours,map_error,map_rmse,pose_error,"
           "coverage,iterations,compute_ms,wait_ms,bytes_sent,bytes_recv,msgs_sent,"
-          "msgs_recv,spurious,frame")
+          "msgs_recv,spurious,frame,nees_pose")
 TOML = 'name = "hand"\nseed = 7\n\n[[robots]]\nid = 1\n'
 
 
@@ -263,7 +263,12 @@ def test_summary(recorded: tuple[Path, dict]) -> None:
                         "wait_ms_median", "bytes_sent", "bytes_recv", "spurious",
                         "bytes_per_step", "ate_aligned_m", "ate_aligned_run_m",
                         "rpe_trans_1s_m", "rpe_rot_1s_deg", "rpe_trans_10s_m",
-                        "rpe_rot_10s_deg", "last_frame_change_step"]
+                        "rpe_rot_10s_deg", "last_frame_change_step", "nees_pose",
+                        "nees_pose_in95", "nees_landmarks", "nees_landmarks_in95"]
+    # The reports carry no mixture covariances: no NEES.
+    nees_none = {"nees_pose": None, "nees_pose_in95": None, "nees_landmarks": None,
+                 "nees_landmarks_in95": None}
+    assert {k: r1.pop(k) for k in nees_none} == {k: r2.pop(k) for k in nees_none} == nees_none
     # Robot 1 never changed frame: both aligned ATEs are the fit of its 3 positions,
     # (10, 20), (10, 21), (10, 25) to (10, 20), (10, 24), (13, 29) (centred sums of
     # squares 14 and 140/3, cross terms -9 and 23). Robot 2 changed frame at t = 1, its
@@ -299,7 +304,8 @@ def test_summary(recorded: tuple[Path, dict]) -> None:
         "ate_rmse_m": (math.sqrt(34 / 3) + math.sqrt(8)) / 2, "coverage": 2.0,
         "spurious": 0.0, "ate_aligned_m": ate_1, "ate_aligned_run_m": (ate_1 + 2.0) / 2,
         "rpe_trans_1s_m": None, "rpe_rot_1s_deg": None, "rpe_trans_10s_m": None,
-        "rpe_rot_10s_deg": None,
+        "rpe_rot_10s_deg": None, **dict.fromkeys(
+            ("nees_pose", "nees_pose_in95", "nees_landmarks", "nees_landmarks_in95")),
         "bytes_sent": 1700, "bytes_recv": 1700, "steps": 3, "rows": 5, "unknown_reports": 0,
         "duplicate_reports": 0, "unmatched_reports": 0, "wall_s": 1.5}, abs=1e-9)
 
@@ -521,3 +527,33 @@ def test_a_resumed_recorder_appends_and_writes_no_row_twice(tmp_path: Path) -> N
     assert summary["robots"]["1"]["ate_aligned_m"] == pytest.approx(
         whole.close()["robots"]["1"]["ate_aligned_m"])
     assert summary["robots"]["1"]["ate_aligned_m"] > 0.1
+
+
+def test_nees_of_the_pose_per_row_and_of_the_final_map(tmp_path: Path) -> None:
+    """Robot 1 (start (10, 20, pi/2)) reports a local pose covariance diag(4, 1, 0.25),
+    which is diag(1, 4, 0.25) in the world. Errors: t = 0 heading 0.5 (NEES 1), t = 1
+    (0, -3) m (NEES 9/4), t = 2 (-3, -4) m (NEES 9 + 4 = 13, outside the 95% band of 3
+    dof, [0.22, 9.35]). Its final map: L0 off by (0, 0.3) m with a world covariance of
+    0.09 along y (NEES 1), L1 and L2 exact (NEES 0, below the band of 2 dof)."""
+    cov = np.diag([4.0, 1.0, 0.25])
+    poses = {0: [0.0, 0.0, 0.5], 1: [1.0, 0.0, 0.0], 2: [5.0, 0.0, 0.0]}
+    mix = np.array([[0.09, 0.0, 1.0], [1.0, 0.2, 1.0], [2.0, 0.0, 2.0]])
+    with Recorder(tmp_path) as rec:
+        rec.on_world(world_info((1,)))
+        for t, gt in TRUTHS.items():
+            rec.on_truth(replace(gt, robot_ids=gt.robot_ids[:1], poses=gt.poses[:1],
+                                 links=gt.links[:1, :1], detects=gt.detects[:1, :1],
+                                 valid=gt.valid[:1]))
+            rep = replace(REPORTS[1, t], pose=np.array(poses[t]), pose_cov=cov)
+            if t == 2:
+                rep = replace(rep, map_mix_covs=mix)
+            rec.on_report(rep)
+        summary = rec.close()
+    rows = read_rows(tmp_path)
+    assert [float(r["nees_pose"]) for r in rows] == pytest.approx([1.0, 2.25, 13.0])
+    r1 = summary["robots"]["1"]
+    assert r1["nees_pose"] == pytest.approx(16.25 / 3)
+    assert r1["nees_pose_in95"] == pytest.approx(2 / 3)
+    assert r1["nees_landmarks"] == pytest.approx(1 / 3)
+    assert r1["nees_landmarks_in95"] == pytest.approx(1 / 3)
+    assert summary["totals"]["nees_pose"] == pytest.approx(16.25 / 3)

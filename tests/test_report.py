@@ -62,6 +62,11 @@ def table_rows(md: Path, which: int = 0) -> list[list[str]]:
     return [[c.strip() for c in line.strip("|").split("|")] for line in lines]
 
 
+def shown(v: float | None, digits: int) -> str:
+    """A figure as report.md's tables show it."""
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
 def test_report_of_one_run_writes_pngs_and_a_report_that_names_them(
         runs: tuple[Path, Path], tmp_path: Path) -> None:
     run = tmp_path / "run"
@@ -86,12 +91,13 @@ def test_report_of_one_run_writes_pngs_and_a_report_that_names_them(
     assert [r[0] for r in fair] == ["1", "2", "mean"]
     for row, k in zip(fair, ("1", "2"), strict=False):
         r = summary["robots"][k]
-        assert row[1:] == [f"{r['ate_aligned_m']:.3f}", f"{r['ate_aligned_run_m']:.3f}",
-                           f"{r['rpe_trans_1s_m']:.3f}", f"{r['rpe_rot_1s_deg']:.2f}",
-                           "-", "-", str(r["spurious"])]  # 4 s of run: no 10 s pair
-    means = [float(x) for x in fair[2][1:3]]
-    assert means == pytest.approx([summary["totals"]["ate_aligned_m"],
-                                   summary["totals"]["ate_aligned_run_m"]], abs=1e-3)
+        assert row[1:] == [shown(r["ate_aligned_m"], 3), shown(r["ate_aligned_run_m"], 3),
+                           shown(r["rpe_trans_1s_m"], 3), shown(r["rpe_rot_1s_deg"], 2),
+                           "-", "-", str(r["spurious"]),  # 4 s of run: no 10 s pair
+                           shown(r["nees_pose"], 1), shown(r["nees_pose_in95"], 2),
+                           shown(r["nees_landmarks"], 1), shown(r["nees_landmarks_in95"], 2)]
+        assert row[2] != "-" and row[8] != "-"
+    assert fair[2][2] == shown(summary["totals"]["ate_aligned_run_m"], 3)
 
 
 def test_overlay_of_two_runs_has_a_row_per_run(runs: tuple[Path, Path],
@@ -103,8 +109,8 @@ def test_overlay_of_two_runs_has_a_row_per_run(runs: tuple[Path, Path],
     fair = table_rows(md, 1)
     assert [r[0] for r in fair] == ["posterior-5 seed 1", "single seed 1"]
     single = json.loads((runs[1] / "summary.json").read_text())["totals"]
-    assert float(fair[1][1]) == pytest.approx(single["ate_aligned_m"], abs=1e-3)
-    assert float(fair[1][7]) == pytest.approx(single["spurious"], abs=0.05)
+    assert fair[1][1] == shown(single["ate_aligned_m"], 3)
+    assert fair[1][7] == shown(single["spurious"], 1)
     folders = re.findall(r"\| `([^`]+)` \|", md.read_text())
     assert [(md.parent / f).resolve() for f in folders] == [r.resolve() for r in runs]
     for path in figure_links(md):
