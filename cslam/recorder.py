@@ -497,9 +497,9 @@ class Recorder:
         figures: dict[str, Any] = {name: _finite(v) for name, v in
                                    trajectory_figures(times, est, ref, frames).items()}
         seg = frame_segments(frames)
-        changed = np.flatnonzero(seg == seg[-1])[0] if seg.size and seg[-1] else None
-        figures["last_frame_change_step"] = rows[changed].timestep if changed is not None \
-            else None
+        changed = seg.size and seg[-1]  # the frame changed at least once
+        figures["last_frame_change_step"] = (
+            rows[int(np.argmax(seg == seg[-1]))].timestep if changed else None)
         return figures
 
     def _nees(self, k: int, rows: list[Row]) -> dict[str, float | None]:
