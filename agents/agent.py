@@ -30,6 +30,7 @@ from agents.consensus import (
     NeighbourView,
     add_missing_landmarks,
     align_labels,
+    consistent,
     fuse_landmarks,
     metropolis_weights,
     pose_covariance,
@@ -39,6 +40,7 @@ from agents.consensus import (
     state_change,
     weight_consensus_weights,
 )
+from agents.duplicates import CoSeen, find_duplicates, merge_labels, scan_matches
 from agents.fastslam import FilterParams, resample_if_needed, slam_step
 from agents.frames import (
     TABLE_COV,
@@ -52,13 +54,14 @@ from agents.global_association import (
     best_labels,
     best_map,
     duplicate_slots,
-    match_among,
     relabel,
     unify,
     unshared,
 )
+from agents.jcbb import jcbb
 from agents.mixture import landmark_mixture_covs, pose_mixture_cov
 from agents.particles import ParticleSet
+from agents.registration import register
 from agents.se2 import compose, inverse, mean_pose, pose_from_detection, wrap_angle
 from protocol import (
     AgentConfig,
@@ -78,6 +81,31 @@ from protocol.messages import frame_id, unchecked
 # confirmed: three sightings where a sighting counts 1 (detect_prob 2/3 or more), two at
 # 0.5, one at 0.4 or less, where it counts 3 or more (see the README on Dataset 6).
 SHARE_MIN_COUNT = 3
+
+# Duplicate landmarks (unknown association): two estimates within the map gate of each
+# other, under their covariances plus a floor for the error that FastSLAM's
+# pose-conditional covariances leave out, and never seen in one scan, are merged. Pairs
+# seen in one scan are recorded up to a radius, beyond which none is merged. Both scale
+# with the sensor's range noise (in its standard deviations), as the error does.
+MERGE_FLOOR_SIGMAS = 0.5
+MERGE_RADIUS_SIGMAS = 5.0
+
+# The spread of a common shift (in the sensor's range standard deviations) and turn (rad)
+# of a neighbour's map against ours in one frame, for the joint test of association.
+FRAME_SHIFT_SIGMAS = 1.0
+FRAME_TURN = np.deg2rad(2.0)
+
+# Landmarks that each of two robots in one frame must hold and the other lack before
+# their maps are registered again (they met again after time apart).
+REVISIT_MIN_LANDMARKS = 8
+
+# Unknown association: a frame that the detections fix but the maps' registration does
+# not confirm is adopted only after this many detections (the maps overlap more as the
+# robots go on together).
+DEFER_DETECTIONS = 50
+
+# The key of the random stream of map registration (the filter's has none).
+REGISTRATION_STREAM = 1
 
 # Reasons of rejected messages a report carries at most (all are counted): a flood of
 # bad messages must not make the report too large to send.
@@ -212,6 +240,10 @@ class Step:
     # are used if they come, but not waited for again until the next timestep, so that
     # a silent peer costs one deadline, not one per iteration.
     missed: set[int] = field(default_factory=set)
+    # The most of the best particle's landmarks that one iteration left unfused, as
+    # inconsistent with a neighbour's estimates of them (unknown association).
+    unfused: int = 0
+    revisits: int = 0  # registrations of two maps in one frame that moved the association
 
 
 def detection_covariance(det: np.ndarray, detector_heading: float,
@@ -262,6 +294,20 @@ class Agent:
         self._mark = 0.0
         self.left: set[int] = set()
         self._codec = CompactCodec(config.robot, self.params.kernels)
+        sigma_range = float(np.sqrt(self.params.R[0, 0]))
+        self._merge_floor = MERGE_FLOOR_SIGMAS * sigma_range
+        self._coseen = CoSeen(MERGE_RADIUS_SIGMAS * sigma_range)
+        # How far two robots' maps in one frame may sit apart as a whole (they were joined
+        # by a transform with an error, and drift apart while the robots are apart).
+        self._frame_cov = np.diag([(FRAME_SHIFT_SIGMAS * sigma_range) ** 2] * 2
+                                  + [FRAME_TURN**2])
+        # Registration's own stream, so that it leaves the filter's draws as they are.
+        self._reg_rng = np.random.default_rng(
+            np.random.SeedSequence([config.seed, config.robot, REGISTRATION_STREAM]))
+        # Labels that are now other labels (a merge of duplicates, or the min-consensus of
+        # labels), so that a neighbour still sending the old one is understood; values
+        # are never keys.
+        self._alias: dict[int, int] = {}
 
     @property
     def deadline(self) -> float | None:
@@ -391,6 +437,45 @@ class Agent:
         # Controls are in the robot's body frame, so prediction works in any frame.
         slam_step(self.ps, sense.dts, sense.controls, sense.obs, sense.obs_ids, self.params,
                   self.rng, self.robot, sense.t)
+        if not self.params.known:
+            self._merge_duplicates(sense)
+
+    def _merge_duplicates(self, sense: SensorData) -> None:
+        """Record which landmarks this scan saw together, then merge the best map's
+        duplicates in every particle."""
+        means, covs, labels = best_map(self.ps)
+        seen = scan_matches(self.ps.poses[self.ps.best()], means, covs, sense.obs,
+                            self.params.R, self.params.gate_known)
+        self._coseen.add_scan(labels[seen], means[seen])
+        pairs = find_duplicates(means, covs, labels, self._coseen, self.config.map_gate,
+                                self._merge_floor)
+        if pairs.size:
+            merge_labels(self.ps, pairs)
+            self._renamed(pairs[:, 1], pairs[:, 0])
+
+    def _renamed(self, old: np.ndarray, new: np.ndarray) -> None:
+        """Our label old[j] is now new[j]: keep the record of scans and the aliases."""
+        self._coseen.relabel(old, new)
+        for a, b in zip(old.tolist(), new.tolist(), strict=True):
+            b = self._alias.get(b, b)
+            if a == b:
+                continue
+            for k, v in self._alias.items():
+                if v == a:
+                    self._alias[k] = b
+            self._alias[a] = b
+
+    def _aliased(self, labels: np.ndarray) -> np.ndarray:
+        """A neighbour's labels with our aliases applied (a slot whose label then occurs
+        twice in its particle is dropped)."""
+        if not self._alias:
+            return labels
+        old = np.fromiter(self._alias.keys(), np.int64, len(self._alias))
+        new = np.fromiter(self._alias.values(), np.int64, len(self._alias))
+        out = relabel(labels, old, new)
+        if np.array_equal(out, labels):
+            return labels
+        return np.where(duplicate_slots(out), -1, out)
 
     @property
     def _iterations(self) -> int:
@@ -615,9 +700,18 @@ class Agent:
         used = m.labels[b] >= 0
         theirs = (np.asarray(m.means[b, used], float), np.asarray(m.covs[b, used], float),
                   m.labels[b, used])
-        T = fuse_transform(T0, P0, best_map(self.ps), theirs, self.params.known,
-                           self.config.map_gate, self.config.frame_margin,
-                           compiled=self.params.kernels)
+        T = None
+        if not self.params.known:  # the maps' own registration, where they are confident
+            sure = m.counts[b, used] >= SHARE_MIN_COUNT
+            T = self._registered(theirs[0][sure], theirs[1][sure], (T0, P0))
+            gathered = self._evidence.get(frame) or self._points.get(frame)
+            if (T is None and gathered is not None
+                    and self._detections(gathered) < DEFER_DETECTIONS):
+                return False  # the maps do not confirm it yet: more detections first
+        if T is None:
+            T = fuse_transform(T0, P0, best_map(self.ps), theirs, self.params.known,
+                               self.config.map_gate, self.config.frame_margin,
+                               compiled=self.params.kernels)
         mine_in_theirs = inverse(T)
         self.ps.transform(mine_in_theirs)
         self.frames.add(self.frame, frame, mine_in_theirs)
@@ -627,60 +721,117 @@ class Agent:
         self._points.clear()
         return True
 
+    @staticmethod
+    def _detections(evidence: TransformEvidence | PointEvidence) -> int:
+        return evidence.count if isinstance(evidence, TransformEvidence) else len(evidence)
+
+    def _registered(self, means: np.ndarray, covs: np.ndarray,
+                    prior: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray | None:
+        """The neighbour's frame in ours from registering its best map (``means``,
+        ``covs``, in its frame) with ours, or None when the maps do not fix it
+        confidently. Only confirmed landmarks take part, each with the floor added to
+        its covariance, as in every comparison of two maps."""
+        mine, mine_covs, _ = self._confirmed_map()
+        floor = self._merge_floor**2 * np.eye(2)
+        reg = register(mine, mine_covs + floor, means, covs + floor, prior, self._reg_rng,
+                       gate=self.config.map_gate)
+        return None if reg is None else reg.T
+
+    def _confirmed_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The best particle's landmarks whose existence count has reached the share
+        threshold: means (M, 2), covs (M, 2, 2), labels (M,)."""
+        b = self.ps.best()
+        keep = (self.ps.labels[b] >= 0) & (self.ps.counts[b] >= SHARE_MIN_COUNT)
+        return self.ps.means[b, keep], self.ps.covs[b, keep], self.ps.labels[b, keep]
+
     # --- fusion -------------------------------------------------------------------------
 
     def _fuse(self, step: Step, msgs: list[ConsensusMsg]) -> None:
         self_w, ws = metropolis_weights(len(step.neighbours),
                                         np.array([m.degree for m in msgs]))
         self_w = 1.0 - ws.sum()
-        views = []
         mine = None if self.params.known else best_labels(self.ps)
-        for m, w in zip(msgs, ws, strict=True):
+        associated = []
+        for m in msgs:
             labels = m.labels
             if mine is not None:
-                labels, unified = self._associate(m, mine)
+                labels, unified = self._associate(step, m, mine)
                 if unified:  # our labels may have changed, and the best map's with them
                     mine = best_labels(self.ps)
-            views.append(self._view(step, m, float(w), labels))
+            associated.append(labels)
+        if mine is not None:  # what a later neighbour renamed, in the earlier ones' too
+            associated = [self._aliased(labels) for labels in associated]
+        # Views once every association is done: an alignment made before our labels
+        # changed would let a landmark we hold under a new label be copied in again.
+        views = [self._view(step, m, float(w), labels)
+                 for m, w, labels in zip(msgs, ws, associated, strict=True)]
         method = self.config.method
         ps = self.ps
+        fusing = views
+        if mine is not None:  # unknown association: fuse only what agrees with ours
+            checked = [consistent(ps, v, self.config.map_gate, self._merge_floor)
+                       for v in views]
+            fusing = [v for v, _ in checked]
+            step.unfused = max(step.unfused, sum(n for _, n in checked))
         if method == "weight":
             log_w = weight_consensus_weights(ps, views, self_w)
-            fuse_landmarks(ps, views, self_w, self.params.kernels)
+            fuse_landmarks(ps, fusing, self_w, self.params.kernels)
             ps.log_w = log_w
         elif method == "posterior":
             log_w = posterior_consensus_weights(ps, views, self_w)
             poses = posterior_consensus_poses(ps, views, self_w)
-            fuse_landmarks(ps, views, self_w, self.params.kernels)
+            fuse_landmarks(ps, fusing, self_w, self.params.kernels)
             ps.log_w, ps.poses = log_w, poses
         if self.params.known:
             add_missing_landmarks(ps, views, compiled=self.params.kernels)
         else:
             add_missing_landmarks(ps, views, SHARE_MIN_COUNT, self.config.map_gate,
-                                  self.params.kernels)
+                                  self.params.kernels, self._merge_floor)
 
-    def _associate(self, m: ConsensusMsg, mine: np.ndarray) -> tuple[np.ndarray, bool]:
+    def _associate(self, step: Step, m: ConsensusMsg, mine: np.ndarray
+                   ) -> tuple[np.ndarray, bool]:
         """Global data association (20)-(22) of our best map (its labels ``mine``:
         ``best_labels``) with the neighbour's: pairs take the smaller label on both
         sides. Returns the neighbour's labels so relabelled, and whether any pair was
         found (then ours may have changed too)."""
+        labels = self._aliased(m.labels)
         b = int(np.argmax(m.log_w))
-        used = m.labels[b] >= 0
-        theirs = m.labels[b, used]
+        used = labels[b] >= 0
+        theirs = labels[b, used]
         ours_only, theirs_only = unshared(mine, theirs, self.params.kernels)
         if not (ours_only.size and theirs_only.size):  # no candidates (most iterations)
-            return m.labels, False
-        means, covs, labels = best_map(self.ps)  # ``mine`` are its labels
-        ia, ib = match_among(means, covs, ours_only, np.asarray(m.means[b, used], float),
-                             np.asarray(m.covs[b, used], float), theirs_only,
-                             self.config.map_gate, self.params.kernels)
-        pairs = np.stack([labels[ia], theirs[ib]], axis=1)
+            return labels, False
+        means, covs, ours = best_map(self.ps)  # ``mine`` are its labels
+        means, covs = means[ours_only], covs[ours_only] + self._merge_floor**2 * np.eye(2)
+        their_means = np.asarray(m.means[b, used][theirs_only], float)
+        their_covs = np.asarray(m.covs[b, used][theirs_only], float)
+        # How our two maps sit in the common frame: as the frame says, give or take a
+        # shift or turn of them all together; or, where both hold enough landmarks the
+        # other lacks (robots meeting again after time apart), as those landmarks'
+        # registration says, which revisits the transform the frame was joined with.
+        T, P_T = np.zeros(3), self._frame_cov
+        if min(ours_only.size, theirs_only.size) >= REVISIT_MIN_LANDMARKS:
+            mine_sure = self.ps.counts[self.ps.best()][self.ps.labels[self.ps.best()] >= 0]
+            sure_p = mine_sure[ours_only] >= SHARE_MIN_COUNT
+            sure_q = m.counts[b, used][theirs_only] >= SHARE_MIN_COUNT
+            reg = register(means[sure_p], covs[sure_p], their_means[sure_q],
+                           their_covs[sure_q], (T, P_T), self._reg_rng,
+                           gate=self.config.map_gate)
+            if reg is not None:
+                T, P_T = reg.T, reg.cov
+                step.revisits += 1
+        # Jointly compatible pairs under that, with the floor for the error the
+        # covariances leave out, as for duplicates.
+        ia, ib = jcbb(means, covs, their_means, their_covs, T, P_T)
+        pairs = np.stack([ours[ours_only[ia]], theirs[theirs_only[ib]]], axis=1)
         if not pairs.size:
-            return m.labels, False
+            return labels, False
         unify(self.ps, pairs)
         target = pairs.min(axis=1)
+        mine_changed = pairs[:, 0] != target
+        self._renamed(pairs[mine_changed, 0], target[mine_changed])
         change = pairs[:, 1] != target
-        labels = relabel(m.labels, pairs[change, 1], target[change])
+        labels = relabel(labels, pairs[change, 1], target[change])
         return np.where(duplicate_slots(labels), -1, labels), True
 
     def _view(self, step: Step, m: ConsensusMsg, weight: float, labels: np.ndarray

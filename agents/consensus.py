@@ -11,7 +11,7 @@ intersection, so that fusing the same estimates again never makes them more cert
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -165,7 +165,8 @@ def fuse_landmarks(ps: ParticleSet, views: list[NeighbourView], self_weight: flo
 
 
 def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView], min_count: int = 0,
-                          gate: float | None = None, compiled: bool = False) -> int:
+                          gate: float | None = None, compiled: bool = False,
+                          floor: float = 0.0) -> int:
     """Copy into each of our particles the landmarks its paired neighbour particles hold
     and it lacks (the union of the data association tables (20)); a label offered by
     several neighbours is taken from the first. Returns the count added.
@@ -173,17 +174,19 @@ def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView], min_count
     ``min_count``: only landmarks the neighbour has confirmed that often are taken.
     ``gate`` (chi-square): a landmark within this Mahalanobis distance of one the
     particle already holds under another label is the same one seen differently (the
-    particle's own association disagreed with the best particle's), so it is not added.
+    particle's own association disagreed with the best particle's), so it is not added;
+    ``floor`` (m) is added to both covariances' spread there, for the error they leave out.
     ``compiled``: the search through ``agents.fusion_kernels.missing`` (same result).
     """
     if compiled:
         width, near = ps.width, -1.0 if gate is None else gate
         found = [(rc[:, 0], rc[:, 1]) for rc in (
             kernels.fusion().missing(ps.labels, ps.means, ps.covs, width, v.labels, v.counts,
-                                     v.means, v.covs, v.pair, v.align, min_count, near)
+                                     v.means, v.covs, v.pair, v.align, min_count, near,
+                                     floor**2)
             for v in views)]
     else:
-        found = [_missing(ps, v, min_count, gate) for v in views]
+        found = [_missing(ps, v, min_count, gate, floor) for v in views]
     if not any(r.size for r, _ in found):  # the usual case, once the maps are merged
         return 0
     rows, labels, sources = [], [], []
@@ -209,7 +212,7 @@ def add_missing_landmarks(ps: ParticleSet, views: list[NeighbourView], min_count
 
 
 def _missing(ps: ParticleSet, v: NeighbourView, min_count: int,
-             gate: float | None) -> tuple[np.ndarray, np.ndarray]:
+             gate: float | None, floor: float) -> tuple[np.ndarray, np.ndarray]:
     """(our particle, slot of its paired neighbour particle) of each landmark to add from
     one neighbour, in row-major order (the numpy reference of the kernel)."""
     theirs = v.labels[v.pair]  # (N, C')
@@ -218,7 +221,8 @@ def _missing(ps: ParticleSet, v: NeighbourView, min_count: int,
     present[r, v.align[r, c]] = True
     r, c = np.nonzero((theirs >= 0) & ~present & (v.counts[v.pair] >= min_count))
     if gate is not None and r.size:
-        near = _near_existing(ps, r, v.means[v.pair[r], c], v.covs[v.pair[r], c], gate)
+        near = _near_existing(ps, r, v.means[v.pair[r], c],
+                              v.covs[v.pair[r], c] + floor**2 * np.eye(2), gate)
         r, c = r[~near], c[~near]
     return r, c
 
@@ -234,6 +238,33 @@ def _near_existing(ps: ParticleSet, rows: np.ndarray, means: np.ndarray, covs: n
     S_inv, _ = inv2(ps.covs[rows, :width] + covs[:, None])
     d2 = np.where(ps.labels[rows, :width] >= 0, mahalanobis2(d, S_inv), np.inf)
     return (d2 < gate).any(axis=1)
+
+
+def consistent(ps: ParticleSet, view: NeighbourView, gate: float, floor: float
+               ) -> tuple[NeighbourView, int]:
+    """The view with the landmarks that disagree with ours left out of its alignment, so
+    that fusion leaves them as they are: those whose estimates are farther apart than
+    ``gate`` (chi-square, 2 dof) under the sum of both covariances plus ``floor``^2 I.
+    A neighbour's map must not drag a landmark that ours places elsewhere (a wrong
+    association, or a frame that is off) to the middle. Also returns how many of the
+    best particle's landmarks were so left out.  ->  (NeighbourView, int)
+    """
+    width = ps.width
+    if width == 0:
+        return view, 0
+    has = (view.align[:, :width] >= 0) & (ps.labels[:, :width] >= 0)
+    if not has.any():
+        return view, 0
+    d = ps.means[:, :width] - _gather(view.means, view, width)
+    S_inv, _ = inv2(ps.covs[:, :width] + _gather(view.covs, view, width)
+                    + floor**2 * np.eye(2))
+    with np.errstate(invalid="ignore"):  # unaligned slots: masked
+        off = has & ~(mahalanobis2(d, S_inv) < gate)
+    if not off.any():
+        return view, 0
+    align = view.align.copy()
+    align[:, :width][off] = -1
+    return replace(view, align=align), int(off[ps.best()].sum())
 
 
 def cross_log_likelihood(ps: ParticleSet, view: NeighbourView) -> np.ndarray:

@@ -167,12 +167,13 @@ def align_labels(labels: np.ndarray, other: np.ndarray) -> np.ndarray:
 def missing(labels: np.ndarray, means: np.ndarray, covs: np.ndarray, width: int,
             their_labels: np.ndarray, their_counts: np.ndarray, their_means: np.ndarray,
             their_covs: np.ndarray, pair: np.ndarray, align: np.ndarray, min_count: int,
-            gate: float) -> np.ndarray:
+            gate: float, floor2: float) -> np.ndarray:
     """``agents.consensus._missing`` (the search of ``add_missing_landmarks``),
     compiled: the (particle, slot of its paired neighbour particle) of each landmark
     that particle holds, confirmed at
     least ``min_count`` times, that ours lacks and that lies, if ``gate`` >= 0, beyond
-    that Mahalanobis distance of every landmark ours holds; in row-major order.
+    that Mahalanobis distance of every landmark ours holds (under the two covariances
+    plus ``floor2`` I); in row-major order.
 
     labels : (N, C);  means : (N, C, 2);  covs : (N, C, 2, 2);  their_* : (N', C', ...);
     pair : (N,);  align : (N, C)  ->  (K, 2)
@@ -196,10 +197,10 @@ def missing(labels: np.ndarray, means: np.ndarray, covs: np.ndarray, width: int,
                     if labels[i, s] < 0:
                         continue
                     # As agents.linalg.inv2 and mahalanobis2 compute it.
-                    a = covs[i, s, 0, 0] + their_covs[j, c, 0, 0]
+                    a = covs[i, s, 0, 0] + their_covs[j, c, 0, 0] + floor2
                     b = covs[i, s, 0, 1] + their_covs[j, c, 0, 1]
                     cc = covs[i, s, 1, 0] + their_covs[j, c, 1, 0]
-                    d = covs[i, s, 1, 1] + their_covs[j, c, 1, 1]
+                    d = covs[i, s, 1, 1] + their_covs[j, c, 1, 1] + floor2
                     det = a * d - b * cc
                     i00, i01, i10, i11 = d / det, -b / det, -cc / det, a / det
                     nx = means[i, s, 0] - their_means[j, c, 0]

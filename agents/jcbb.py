@@ -17,7 +17,9 @@ is small, and explained by T when P_T is large.
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
+
+# scipy.special's chi-square quantile: scipy.stats would add a second to every agent's start.
+from scipy.special import chdtri
 
 from agents.linalg import inv2
 from agents.registration import gated_pairs, transform_jacobian, transformed
@@ -54,7 +56,7 @@ def jcbb(p_means: np.ndarray, p_covs: np.ndarray, q_means: np.ndarray, q_covs: n
     J = transform_jacobian(T, q_means)  # (B, 2, 3)
     # Individual compatibility, T's uncertainty included.
     JPJ = J @ P_T @ np.swapaxes(J, 1, 2)
-    a, b, d2 = gated_pairs(p_means, p_covs, pts, covs + JPJ, float(chi2.ppf(gate_prob, 2)))
+    a, b, d2 = gated_pairs(p_means, p_covs, pts, covs + JPJ, float(chdtri(2, 1.0 - gate_prob)))
     if a.size == 0:
         return empty, empty
     # Each candidate's share of the sums s, g, M, under its covariance without T's part.
@@ -74,7 +76,7 @@ def jcbb(p_means: np.ndarray, p_covs: np.ndarray, q_means: np.ndarray, q_covs: n
         k = np.nonzero(b == ob)[0]
         cands.append(k[np.argsort(d2[k], kind="stable")].tolist())
     n = len(obs)
-    limit = chi2.ppf(gate_prob, 2 * np.arange(n + 1)).tolist()
+    limit = chdtri(2 * np.arange(n + 1), 1.0 - gate_prob).tolist()
     P_T = np.asarray(P_T, dtype=float)
     ka, ke = a.tolist(), e.tolist()
 

@@ -93,7 +93,7 @@ def warm_up() -> None:
     for their_labels, form in ((readonly, readonly), (np.copy, readonly), (np.copy, np.copy),
                                (np.copy, strided), (strided, strided)):
         k.missing(labels, means, covs, c, their_labels(labels), form(counts), form(means),
-                  form(covs), pair, align, 0, 9.0)
+                  form(covs), pair, align, 0, 9.0, 0.25)
     k.width(labels)
     compact().delta_flags(means, covs, np.ones((n, c), np.int16), labels, means, covs,
                           np.ones((n, c), np.int16), labels, np.arange(n, dtype=np.int32),

@@ -33,7 +33,7 @@ from tests.factories import (
     scenario_text,
     sensor_data,
 )
-from world.scenario import parse_scenario
+from world.scenario import load_scenario, parse_scenario
 from world.simulation import World
 
 
@@ -375,3 +375,19 @@ def test_robots_merge_from_detections_without_heading(one_way: bool) -> None:
     est = compose(starts[1], last[2].pose)
     true = truth.poses[truth.robot_ids.tolist().index(2)]
     assert np.hypot(*(est[:2] - true[:2])) < 3.0
+
+
+def test_no_particle_ever_holds_a_label_twice() -> None:
+    """With several neighbours, one's association can rename our labels after another's
+    message was aligned with them: the alignment must follow, or a landmark held under
+    its new label is copied in again (in the paper scenario, robot 4 at timestep 153)."""
+    world = World(load_scenario("paper").with_overrides(steps=160, seed=1), "t")
+    net = LocalNetwork([world.agent_config(k) for k in world.robot_ids])
+    multi = 0
+    while (ws := world.step()) is not None:
+        multi += sum(rep.mode == "multi" for rep in net.step(ws.sensor))
+        for agent in net.agents.values():
+            for row in agent.ps.labels:
+                held = row[row >= 0]
+                assert np.unique(held).size == held.size, (agent.robot, ws.t)
+    assert multi > 0

@@ -13,6 +13,7 @@ from agents.consensus import (
     NeighbourView,
     add_missing_landmarks,
     align_labels,
+    consistent,
     cross_log_likelihood,
     fuse_landmarks,
     metropolis_weights,
@@ -183,6 +184,27 @@ def test_repeated_fusion_never_beats_fusing_once() -> None:
             assert np.linalg.eigvalsh(many.covs[i, m] - once.covs[i, m]).min() > -1e-9
             assert np.linalg.eigvalsh(many.covs[i, m] - independent[i, m]).min() > -1e-9
             assert (np.linalg.eigvalsh(many.covs[i, m]) > 0).all()
+
+
+def test_a_landmark_the_neighbour_places_elsewhere_is_left_unfused() -> None:
+    """One neighbour's estimate far from ours (beyond the gate under both covariances
+    and the floor) does not drag ours to the middle; the others are fused."""
+    a = random_particles(3, 3, seed=7)
+    a.covs = np.tile(0.04 * np.eye(2), (3, 3, 1, 1))
+    b = a.copy()
+    b.means[:, 0] += 0.2  # agrees (0.28 m off)
+    b.means[:, 1] += 4.0  # a wrong association: 4 m off, with 0.2 m claimed
+    self_w, ws = metropolis_weights(1, np.array([1]))
+    view, off = consistent(a, view_of(a, b, ws[0]), 9.21, 0.5)
+    assert off == 1  # landmark 1 of the best particle
+    fused = a.copy()
+    fuse_landmarks(fused, [view], self_w)
+    np.testing.assert_allclose(fused.means[:, 1], a.means[:, 1])  # left as it was
+    np.testing.assert_allclose(fused.means[:, 0], a.means[:, 0] + 0.1)
+    np.testing.assert_allclose(fused.means[:, 2], a.means[:, 2])
+    # With a floor as large as the offset, it agrees again and is fused.
+    view, off = consistent(a, view_of(a, b, ws[0]), 9.21, 4.0)
+    assert off == 0 and (view.align >= 0).sum() == 9
 
 
 def test_fusion_averages_information_and_keeps_unshared_landmarks() -> None:
@@ -393,9 +415,9 @@ def test_compiled_fusion_and_state_change_give_the_numpy_reference_results(
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 10_000), st.integers(1, 3), st.sampled_from([0, 2]),
-       st.sampled_from([None, 2.0, 9.21]))
+       st.sampled_from([None, 2.0, 9.21]), st.sampled_from([0.0, 1.5]))
 def test_compiled_missing_landmark_search_gives_the_numpy_reference_result(
-        seed: int, neighbours: int, min_count: int, gate: float | None) -> None:
+        seed: int, neighbours: int, min_count: int, gate: float | None, floor: float) -> None:
     pytest.importorskip("numba")
     rng = np.random.default_rng(seed)
 
@@ -408,8 +430,9 @@ def test_compiled_missing_landmark_search_gives_the_numpy_reference_result(
     mine = crowded(seed)
     views = [view_of(mine, crowded(seed + 1 + k), 0.2, robot=k + 2) for k in range(neighbours)]
     reference, compiled = mine.copy(), mine.copy()
-    added = add_missing_landmarks(reference, views, min_count, gate)
-    assert add_missing_landmarks(compiled, views, min_count, gate, compiled=True) == added
+    added = add_missing_landmarks(reference, views, min_count, gate, floor=floor)
+    assert add_missing_landmarks(compiled, views, min_count, gate, compiled=True,
+                                 floor=floor) == added
     for name in ("labels", "means", "covs", "counts"):
         np.testing.assert_array_equal(getattr(compiled, name), getattr(reference, name))
     # What the reference added is what was asked for: offered, confirmed, not held.
