@@ -917,6 +917,7 @@ class Agent:
             peer_bytes_sent=np.array([traffic.sent.get(p, 0) for p in peers], dtype=np.int64),
             peer_bytes_recv=np.array([traffic.recv.get(p, 0) for p in peers], dtype=np.int64),
             rejected=self._rejected, rejections=tuple(self._rejections),
+            unfused=step.unfused, revisits=step.revisits,
             pose_cov=pose_mixture_cov(ps.poses, weights, ps.poses[b]),
             map_mix_covs=landmark_mixture_covs(ps.means, ps.covs, ps.labels, weights,
                                                ps.labels[b, used], ps.means[b, used]))

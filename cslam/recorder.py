@@ -73,11 +73,14 @@ class Row(NamedTuple):
     spurious: int
     frame: int
     nees_pose: float
+    unfused: int
+    revisits: int
 
 
 METRICS_COLUMNS: tuple[str, ...] = Row._fields
-"""Header of metrics.csv: DESIGN.md's 17 columns, then ``spurious``, ``frame`` and
-``nees_pose`` (empty where the report has no pose covariance or the truth is unknown)."""
+"""Header of metrics.csv: DESIGN.md's 17 columns, then ``spurious``, ``frame``,
+``nees_pose`` (empty where the report has no pose covariance or the truth is unknown),
+``unfused`` and ``revisits`` (the report's)."""
 
 MAP_COLUMNS = ("x", "y", "sxx", "sxy", "syy")
 MEAN_FIGURES = ("spurious", "ate_aligned_m", "ate_aligned_run_m", *(
@@ -144,13 +147,26 @@ def _poses_at(tum: tuple[np.ndarray, np.ndarray], times: np.ndarray) -> np.ndarr
 
 def _read_rows(path: Path) -> list[Row]:
     """The rows of a metrics.csv written before; a last line cut short (the writer was
-    killed in the middle of it) is removed from the file."""
-    lines = csv.reader(_cut_partial_line(path).splitlines()[1:])
+    killed in the middle of it) is removed from the file. Columns are taken by their
+    header's names; one that a file of an earlier version lacks is empty (a float) or
+    0, and the file is rewritten with today's columns, so that rows appended to it
+    line up."""
+    text = _cut_partial_line(path)
+    reader = csv.reader(text.splitlines())
+    header = next(reader, list(METRICS_COLUMNS))
     hints = get_type_hints(Row)
     kinds: dict[Any, Callable[[str], Any]] = {
-        int: int, str: str, float: lambda v: float(v) if v else math.nan}
-    parse = [kinds[hints[name]] for name in METRICS_COLUMNS]
-    return [Row(*(f(v) for f, v in zip(parse, line, strict=True))) for line in lines if line]
+        int: lambda v: int(v) if v else 0, str: str,
+        float: lambda v: float(v) if v else math.nan}
+    where = {name: i for i, name in enumerate(header)}
+    rows = [Row(*(kinds[hints[name]](line[where[name]] if name in where else "")
+                  for name in METRICS_COLUMNS)) for line in reader if line]
+    if tuple(header) != METRICS_COLUMNS:
+        with path.open("w", newline="") as f:
+            out = csv.writer(f, lineterminator="\n")
+            out.writerow(METRICS_COLUMNS)
+            out.writerows([_cell(v) for v in row] for row in rows)
+    return rows
 
 
 def _plain(o: object) -> object:
@@ -403,7 +419,8 @@ class Recorder:
             bytes_sent=rep.bytes_sent, bytes_recv=rep.bytes_recv, msgs_sent=rep.msgs_sent,
             msgs_recv=rep.msgs_recv, spurious=mm.spurious, frame=rep.frame,
             nees_pose=pose_nees(pose, true_pose, start, rep.pose_cov)
-            if valid and rep.pose_cov.shape[0] == 3 else math.nan)
+            if valid and rep.pose_cov.shape[0] == 3 else math.nan,
+            unfused=rep.unfused, revisits=rep.revisits)
         self._csv.writerow([_cell(v) for v in row])
         self._metrics.flush()
         if self._on_row is not None:

@@ -371,6 +371,11 @@ class Report(Validated):
     # map_mix_covs: sxx, sxy, syy per landmark of map_means.
     pose_cov: np.ndarray = optional_array(*F64, shape=("S", 3))
     map_mix_covs: np.ndarray = optional_array(*F64, shape=("Q", 3))
+    # Unknown association: the most landmarks of the best map one consensus iteration
+    # left unfused as inconsistent with a neighbour's estimates of them, and the
+    # registrations of two maps in one frame that moved the association.
+    unfused: int = scalar(int, low=0, default=0)
+    revisits: int = scalar(int, low=0, default=0)
 
     def check(self, dims: dict[str, int]) -> None:
         if dims["S"] not in (0, 3):

@@ -27,7 +27,7 @@ from protocol.messages import GroundTruth, Report, WorldInfo
 HALF_PI = math.pi / 2
 HEADER = ("timestep,time,robot,method,mode,neighbours,map_error,map_rmse,pose_error,"
           "coverage,iterations,compute_ms,wait_ms,bytes_sent,bytes_recv,msgs_sent,"
-          "msgs_recv,spurious,frame,nees_pose")
+          "msgs_recv,spurious,frame,nees_pose,unfused,revisits")
 TOML = 'name = "hand"\nseed = 7\n\n[[robots]]\nid = 1\n'
 
 
@@ -557,3 +557,28 @@ def test_nees_of_the_pose_per_row_and_of_the_final_map(tmp_path: Path) -> None:
     assert r1["nees_landmarks"] == pytest.approx(1 / 3)
     assert r1["nees_landmarks_in95"] == pytest.approx(1 / 3)
     assert summary["totals"]["nees_pose"] == pytest.approx(16.25 / 3)
+
+
+def test_a_folder_of_an_earlier_version_resumes_with_todays_columns(tmp_path: Path) -> None:
+    """A metrics.csv without the columns added since (here the last three) is read by
+    its header's names and rewritten with today's, so that appended rows line up."""
+    first = Recorder(tmp_path)
+    first.on_world(world_info())
+    first.on_truth(TRUTHS[0])
+    first.on_report(report(1, 0, [0.0, 0.0, 0.0]))
+    first.close()
+    old = HEADER.split(",")[:-3]
+    path = tmp_path / "metrics.csv"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(",".join(line.split(",")[:len(old)]) for line in lines) + "\n")
+    assert path.read_text().splitlines()[0] == ",".join(old)
+    with Recorder(tmp_path, resume=True) as again:
+        assert again.rows_written == 1
+        again.on_world(world_info())
+        again.on_truth(TRUTHS[1])
+        again.on_report(report(1, 1, [0.0, 0.0, 0.0]))
+    rows = read_rows(tmp_path)
+    assert path.read_text().splitlines()[0] == HEADER
+    assert [int(r["timestep"]) for r in rows] == [0, 1]
+    assert rows[0]["nees_pose"] == "" and rows[0]["unfused"] == "0"
+    assert rows[0]["map_error"] == rows[1]["map_error"]  # the kept values are as written
