@@ -20,7 +20,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 
 import numpy as np
@@ -98,11 +98,6 @@ FRAME_TURN = np.deg2rad(2.0)
 # Landmarks that each of two robots in one frame must hold and the other lack before
 # their maps are registered again (they met again after time apart).
 REVISIT_MIN_LANDMARKS = 8
-
-# Unknown association: a frame that the detections fix but the maps' registration does
-# not confirm is adopted only after this many detections (the maps overlap more as the
-# robots go on together).
-DEFER_DETECTIONS = 50
 
 # The key of the random stream of map registration (the filter's has none).
 REGISTRATION_STREAM = 1
@@ -244,6 +239,9 @@ class Step:
     # inconsistent with a neighbour's estimates of them (unknown association).
     unfused: int = 0
     revisits: int = 0  # registrations of two maps in one frame that moved the association
+    # Per peer: (the alignment tested, it with the inconsistent slots unaligned, their
+    # count in the best particle).
+    consistent: dict[int, tuple[np.ndarray, np.ndarray, int]] = field(default_factory=dict)
 
 
 def detection_covariance(det: np.ndarray, detector_heading: float,
@@ -297,6 +295,7 @@ class Agent:
         sigma_range = float(np.sqrt(self.params.R[0, 0]))
         self._merge_floor = MERGE_FLOOR_SIGMAS * sigma_range
         self._coseen = CoSeen(MERGE_RADIUS_SIGMAS * sigma_range)
+        self._reach = self.params.sensor_range + 5.0 * sigma_range  # what a scan can see
         # How far two robots' maps in one frame may sit apart as a whole (they were joined
         # by a transform with an error, and drift apart while the robots are apart).
         self._frame_cov = np.diag([(FRAME_SHIFT_SIGMAS * sigma_range) ** 2] * 2
@@ -308,6 +307,8 @@ class Agent:
         # labels), so that a neighbour still sending the old one is understood; values
         # are never keys.
         self._alias: dict[int, int] = {}
+        self._alias_sorted: tuple[np.ndarray, np.ndarray] | None = None  # keys, values
+        self._renames = 0  # calls of _renamed so far
 
     @property
     def deadline(self) -> float | None:
@@ -445,7 +446,7 @@ class Agent:
         duplicates in every particle."""
         means, covs, labels = best_map(self.ps)
         seen = scan_matches(self.ps.poses[self.ps.best()], means, covs, sense.obs,
-                            self.params.R, self.params.gate_known)
+                            self.params.R, self.params.gate_known, self._reach)
         self._coseen.add_scan(labels[seen], means[seen])
         pairs = find_duplicates(means, covs, labels, self._coseen, self.config.map_gate,
                                 self._merge_floor)
@@ -455,7 +456,11 @@ class Agent:
 
     def _renamed(self, old: np.ndarray, new: np.ndarray) -> None:
         """Our label old[j] is now new[j]: keep the record of scans and the aliases."""
+        if old.size == 0:
+            return
         self._coseen.relabel(old, new)
+        self._alias_sorted = None
+        self._renames += 1
         for a, b in zip(old.tolist(), new.tolist(), strict=True):
             b = self._alias.get(b, b)
             if a == b:
@@ -468,13 +473,18 @@ class Agent:
     def _aliased(self, labels: np.ndarray) -> np.ndarray:
         """A neighbour's labels with our aliases applied (a slot whose label then occurs
         twice in its particle is dropped)."""
-        if not self._alias:
+        if self._alias_sorted is None:
+            if not self._alias:
+                return labels
+            old = np.array(sorted(self._alias), dtype=np.int64)
+            self._alias_sorted = old, np.array([self._alias[k] for k in old.tolist()],
+                                               dtype=np.int64)
+        old, new = self._alias_sorted
+        pos = np.searchsorted(old, labels).clip(0, old.size - 1)
+        hit = old[pos] == labels
+        if not hit.any():  # the usual case: the neighbour renamed them too
             return labels
-        old = np.fromiter(self._alias.keys(), np.int64, len(self._alias))
-        new = np.fromiter(self._alias.values(), np.int64, len(self._alias))
-        out = relabel(labels, old, new)
-        if np.array_equal(out, labels):
-            return labels
+        out = np.where(hit, new[pos], labels)
         return np.where(duplicate_slots(out), -1, out)
 
     @property
@@ -704,10 +714,6 @@ class Agent:
         if not self.params.known:  # the maps' own registration, where they are confident
             sure = m.counts[b, used] >= SHARE_MIN_COUNT
             T = self._registered(theirs[0][sure], theirs[1][sure], (T0, P0))
-            gathered = self._evidence.get(frame) or self._points.get(frame)
-            if (T is None and gathered is not None
-                    and self._detections(gathered) < DEFER_DETECTIONS):
-                return False  # the maps do not confirm it yet: more detections first
         if T is None:
             T = fuse_transform(T0, P0, best_map(self.ps), theirs, self.params.known,
                                self.config.map_gate, self.config.frame_margin,
@@ -721,21 +727,20 @@ class Agent:
         self._points.clear()
         return True
 
-    @staticmethod
-    def _detections(evidence: TransformEvidence | PointEvidence) -> int:
-        return evidence.count if isinstance(evidence, TransformEvidence) else len(evidence)
-
     def _registered(self, means: np.ndarray, covs: np.ndarray,
-                    prior: tuple[np.ndarray, np.ndarray] | None) -> np.ndarray | None:
+                    prior: tuple[np.ndarray, np.ndarray]) -> np.ndarray | None:
         """The neighbour's frame in ours from registering its best map (``means``,
-        ``covs``, in its frame) with ours, or None when the maps do not fix it
-        confidently. Only confirmed landmarks take part, each with the floor added to
+        ``covs``, in its frame) with ours, fused with the detections' estimate
+        ``prior``; None when the maps do not fix it confidently or contradict the
+        detections. Only confirmed landmarks take part, each with the floor added to
         its covariance, as in every comparison of two maps."""
         mine, mine_covs, _ = self._confirmed_map()
         floor = self._merge_floor**2 * np.eye(2)
         reg = register(mine, mine_covs + floor, means, covs + floor, prior, self._reg_rng,
                        gate=self.config.map_gate)
-        return None if reg is None else reg.T
+        # One that contradicts the detections is not taken: maps alike in two places
+        # (seen: a registration 53 degrees off the detections, with 17 inliers to 10).
+        return None if reg is None or not reg.prior_used else reg.T
 
     def _confirmed_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The best particle's landmarks whose existence count has reached the share
@@ -751,6 +756,7 @@ class Agent:
                                         np.array([m.degree for m in msgs]))
         self_w = 1.0 - ws.sum()
         mine = None if self.params.known else best_labels(self.ps)
+        renames = self._renames
         associated = []
         for m in msgs:
             labels = m.labels
@@ -759,7 +765,8 @@ class Agent:
                 if unified:  # our labels may have changed, and the best map's with them
                     mine = best_labels(self.ps)
             associated.append(labels)
-        if mine is not None:  # what a later neighbour renamed, in the earlier ones' too
+        if mine is not None and self._renames != renames:
+            # Our labels were renamed meanwhile: in the earlier neighbours' labels too.
             associated = [self._aliased(labels) for labels in associated]
         # Views once every association is done: an alignment made before our labels
         # changed would let a landmark we hold under a new label be copied in again.
@@ -769,8 +776,7 @@ class Agent:
         ps = self.ps
         fusing = views
         if mine is not None:  # unknown association: fuse only what agrees with ours
-            checked = [consistent(ps, v, self.config.map_gate, self._merge_floor)
-                       for v in views]
+            checked = [self._consistent(step, v) for v in views]
             fusing = [v for v, _ in checked]
             step.unfused = max(step.unfused, sum(n for _, n in checked))
         if method == "weight":
@@ -787,6 +793,17 @@ class Agent:
         else:
             add_missing_landmarks(ps, views, SHARE_MIN_COUNT, self.config.map_gate,
                                   self.params.kernels, self._merge_floor)
+
+    def _consistent(self, step: Step, view: NeighbourView) -> tuple[NeighbourView, int]:
+        """``consistent`` of a view, tested again only when its alignment changed (an
+        estimate that agreed at the first iteration agrees at the next: fusion brings
+        the two nearer)."""
+        cached = step.consistent.get(view.robot)
+        if cached is not None and cached[0] is view.align:
+            return replace(view, align=cached[1]), cached[2]
+        checked, off = consistent(self.ps, view, self.config.map_gate, self._merge_floor)
+        step.consistent[view.robot] = (view.align, checked.align, off)
+        return checked, off
 
     def _associate(self, step: Step, m: ConsensusMsg, mine: np.ndarray
                    ) -> tuple[np.ndarray, bool]:
@@ -817,7 +834,7 @@ class Agent:
             reg = register(means[sure_p], covs[sure_p], their_means[sure_q],
                            their_covs[sure_q], (T, P_T), self._reg_rng,
                            gate=self.config.map_gate)
-            if reg is not None:
+            if reg is not None and reg.prior_used:  # within how far the maps may sit apart
                 T, P_T = reg.T, reg.cov
                 step.revisits += 1
         # Jointly compatible pairs under that, with the floor for the error the

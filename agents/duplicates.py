@@ -14,29 +14,32 @@ from __future__ import annotations
 import numpy as np
 
 from agents.fastslam import assign_one_to_one, observation_model
-from agents.global_association import pairwise_d2, relabel
-from agents.linalg import inv2
+from agents.global_association import relabel
+from agents.linalg import inv2, mahalanobis2
 from agents.particles import ParticleSet
 from agents.se2 import wrap_angle
 
 
 def scan_matches(pose: np.ndarray, means: np.ndarray, covs: np.ndarray, obs: np.ndarray,
-                 R: np.ndarray, gate: float) -> np.ndarray:
+                 R: np.ndarray, gate: float, reach: float) -> np.ndarray:
     """The landmarks that a scan's observations match one to one (the likeliest pair
-    first, within ``gate``) from ``pose``: those seen in that scan.
+    first, within ``gate``) from ``pose``: those seen in that scan. Landmarks farther
+    than ``reach`` from the pose are not candidates.
 
     pose : shape (3,);  means : shape (M, 2);  covs : shape (M, 2, 2);
     obs : shape (Z, 2) range, bearing;  R : shape (2, 2)  ->  indices into M, shape (K,)
     """
-    if not (means.shape[0] and obs.shape[0]):
+    d = means - pose[:2]
+    cand = np.nonzero((d * d).sum(-1) < reach**2)[0]
+    if not (cand.size and obs.shape[0]):
         return np.zeros(0, np.intp)
-    zhat, _, S = observation_model(pose[None, :], means, covs, R)  # (M, 2), (M, 2, 2)
+    zhat, _, S = observation_model(pose[None, :], means[cand], covs[cand], R)
     S_inv, det = inv2(S)
-    nu = obs[:, None, :] - zhat[None, :, :]  # (Z, M, 2)
+    nu = obs[:, None, :] - zhat[None, :, :]  # (Z, K, 2)
     nu[..., 1] = wrap_angle(nu[..., 1])
-    d2 = np.einsum("zmi,mij,zmj->zm", nu, S_inv, nu)
-    score = np.where(d2 < gate, d2 + np.log(det)[None, :], np.inf)[None]  # (1, Z, M)
-    slot = assign_one_to_one(score, np.arange(means.shape[0]))[0]
+    d2 = mahalanobis2(nu, S_inv[None])
+    score = np.where(d2 < gate, d2 + np.log(det)[None, :], np.inf)[None]  # (1, Z, K)
+    slot = assign_one_to_one(score, cand)[0]
     return slot[slot >= 0]
 
 
@@ -94,15 +97,17 @@ def find_duplicates(means: np.ndarray, covs: np.ndarray, labels: np.ndarray,
     m = means.shape[0]
     if m < 2:
         return np.zeros((0, 2), np.int64)
-    d2 = pairwise_d2(means, covs + floor**2 * np.eye(2), means, np.zeros_like(covs))
     d = means[:, None, :] - means[None, :, :]
-    near = (d2 < gate) & ((d * d).sum(-1) < coseen.radius**2)
-    i, j = np.nonzero(np.triu(near, k=1))
+    i, j = np.nonzero(np.triu((d * d).sum(-1) < coseen.radius**2, k=1))
+    S_inv, _ = inv2(covs[i] + covs[j] + floor**2 * np.eye(2))
+    d2 = mahalanobis2(means[i] - means[j], S_inv)
+    ok = d2 < gate
+    i, j, d2 = i[ok], j[ok], d2[ok]
     if i.size == 0:
         return np.zeros((0, 2), np.int64)
     ok = ~coseen.contains(labels[i], labels[j])
-    i, j = i[ok], j[ok]
-    order = np.argsort(d2[i, j], kind="stable")
+    i, j, d2 = i[ok], j[ok], d2[ok]
+    order = np.argsort(d2, kind="stable")
     used = np.zeros(m, dtype=bool)
     pairs = []
     for a, b in zip(i[order].tolist(), j[order].tolist(), strict=True):

@@ -263,8 +263,8 @@ def init_landmarks(poses: np.ndarray, z: np.ndarray, R: np.ndarray
 @dataclass(frozen=True, slots=True)
 class Association:
     """Per particle and observation: the slot it updates (-1: none), whether it creates a
-    new landmark, and, per candidate slot, whether it was seen or only near an
-    observation (for the existence counters).
+    new landmark, and, per candidate slot, whether it lies near an observation that no
+    landmark took (for the existence counters).
 
     slot, new : shape (N, Z);  cols : shape (W,) candidate slots;  near : shape (N, W)
     """
@@ -354,7 +354,9 @@ def associate_unknown(ps: ParticleSet, obs: np.ndarray, p: FilterParams,
     slot = assign_one_to_one(score, cols)
     gated = np.isfinite(score).any(axis=2)
     new = ~gated & (d2.min(axis=2) > p.gate_new)
-    near = (d2 < p.gate_new).any(axis=1)  # (N, W)
+    # Near an observation that no landmark took: it may have been this one, seen badly.
+    # One that another landmark took explains no second one (a copy of that landmark).
+    near = ((d2 < p.gate_new) & (slot < 0)[:, :, None]).any(axis=1)  # (N, W)
     return Association(slot, new, cols, near)
 
 
@@ -523,8 +525,8 @@ def observe_fastslam2(ps: ParticleSet, dts: np.ndarray, controls: np.ndarray,
 def _update_existence(ps: ParticleSet, assoc: Association, n_idx: np.ndarray,
                       cols: np.ndarray, p: FilterParams) -> int:
     """Count ``p.sighting_weight`` for a landmark seen, -1 for one expected in view (well
-    inside range and field of view) but not seen nor near any observation; delete it
-    below zero."""
+    inside range and field of view) but not seen nor near an observation that no landmark
+    took; delete it below zero."""
     c = assoc.cols
     seen = np.zeros((ps.n, ps.capacity), dtype=bool)
     seen[n_idx, cols] = True

@@ -384,7 +384,7 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
     (d2 + log|S|), the best pair first, ties to the lower observation and then the
     lower candidate, as ``fastslam.assign_one_to_one``; with which observations had a
     candidate below ``gate_known``, the smallest Mahalanobis distance, and which
-    candidates lie within ``gate_new`` of some observation.
+    candidates lie within ``gate_new`` of some observation that no landmark took.
 
     poses : (N, 3);  means : (N, C, 2);  covs : (N, C, 2, 2);  cols : (W,) slots;
     valid : (N, W);  obs : (Z, 2)  ->  slot (N, Z) (-1: none), gated (N, Z),
@@ -407,6 +407,8 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
     pair_z = np.empty(w_count * z_count, dtype=np.int64)
     pair_k = np.empty(w_count * z_count, dtype=np.int64)
     taken = np.zeros(w_count, dtype=np.bool_)
+    close_z = np.empty(w_count * z_count, dtype=np.int64)
+    close_k = np.empty(w_count * z_count, dtype=np.int64)
     for i in range(n):
         px, py, pth = poses[i, 0], poses[i, 1], poses[i, 2]
         for k in range(w_count):
@@ -424,6 +426,7 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
                                                               + pred[k, 3] * pred[k, 3])
             pred[k, 6] = 1.0 / (det * top)  # det(S^-1) / its largest: no cancellation
         m = 0
+        c_count = 0
         for j in range(z_count):
             for k in range(w_count):
                 if not valid[i, k]:
@@ -437,7 +440,8 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
                 if d2 < min_d2[i, j]:
                     min_d2[i, j] = d2
                 if d2 < gate_new:
-                    near[i, k] = True
+                    close_z[c_count], close_k[c_count] = j, k
+                    c_count += 1
                 if d2 < gate_known:
                     gated[i, j] = True
                     pair_score[m], pair_z[m], pair_k[m] = d2 + pred[k, 5], j, k
@@ -448,6 +452,9 @@ def gate_unknown(poses: np.ndarray, means: np.ndarray, covs: np.ndarray,
             if slot[i, j] < 0 and not taken[k]:
                 slot[i, j] = cols[k]
                 taken[k] = True
+        for e in range(c_count):
+            if slot[i, close_z[e]] < 0:
+                near[i, close_k[e]] = True
     return slot, gated, min_d2, near
 
 @njit(cache=True)

@@ -31,7 +31,8 @@ def test_scan_matches_finds_each_observed_landmark_once() -> None:
     means = np.array([[5.0, 0.0], [5.0, 1.5], [0.0, 8.0]])
     covs = np.tile(0.01 * np.eye(2), (3, 1, 1))
     obs = _observe(np.zeros(3), means[:2])
-    seen = scan_matches(np.zeros(3), means, covs, obs, R, 9.21)
+    seen = scan_matches(np.zeros(3), means, covs, obs, R, 9.21, 30.0)
+    assert scan_matches(np.zeros(3), means, covs, obs, R, 9.21, 5.1).tolist() == [0]  # out of reach
     assert sorted(seen.tolist()) == [0, 1]
 
 
@@ -65,7 +66,7 @@ def test_two_landmarks_seen_in_one_scan_stay_two() -> None:
     coseen = CoSeen(5.0)
     m, c, lab = best_map(ps)
     assert find_duplicates(m, c, lab, coseen, 9.21, 0.5).shape == (1, 2)  # unseen: merged
-    seen = scan_matches(np.zeros(3), m, c, _observe(np.zeros(3), means), R, 9.21)
+    seen = scan_matches(np.zeros(3), m, c, _observe(np.zeros(3), means), R, 9.21, 30.0)
     coseen.add_scan(lab[seen], m[seen])
     assert find_duplicates(m, c, lab, coseen, 9.21, 0.5).shape == (0, 2)
     assert merge_labels(ps, np.zeros((0, 2), np.int64)) == 0

@@ -509,7 +509,7 @@ def test_compiled_unknown_gating_gives_the_numpy_reference_association(
         update_map(ps, b, m.obs, m.obs_ids, numpy_only, 1, m.t, weigh=True)
     assert associated > 100
     if gate_new is not None:
-        assert near > associated  # candidates near an observation but not updated by it
+        assert near > 0  # candidates near an observation that no landmark took
 
 
 @pytest.mark.parametrize(("detect_prob", "weigh"), [(0.3, True), (0.3, False), (0.6, True)])
@@ -536,3 +536,31 @@ def test_the_compiled_unknown_map_update_gives_the_numpy_reference_result(
         associated += want.associated
         deleted += want.deleted
     assert associated > 1000 and deleted > 0
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_a_copy_next_to_a_landmark_seen_loses_its_existence(compiled: bool) -> None:
+    """An observation explains one landmark: a copy beside the landmark it took is
+    missed (and removed below zero), not spared as near an observation. Beside an
+    observation no landmark took (between the gates) it is spared."""
+    p = replace(params(), kernels=compiled)
+    ps = ParticleSet.empty(2, capacity=4)
+    ps.means[:, :2] = [[10.0, 0.0], [10.0, 2.0]]  # a landmark and a copy 2 m off
+    ps.covs[:, :2] = 0.05 * np.eye(2)
+    ps.labels[:, :2] = [7, 8]
+    ps.counts[:, :2] = [5, 0]
+    seen = np.array([[10.0, 0.0]])  # range, bearing of the landmark from the origin
+    stats = observe(ps.copy(), seen, np.array([-1]), p, 1, 0)
+    after = ps.copy()
+    observe(after, seen, np.array([-1]), p, 1, 0)
+    assert stats.deleted == 2  # the copy, in both particles
+    assert (after.labels[:, 0] == 7).all() and (after.labels[:, 1] < 0).all()
+    # An observation 3.3 m beyond the copy (sigma_range 1 m): farther than gate_known
+    # from either landmark, within gate_new of the copy. No landmark takes it, nor does
+    # it make one; the copy is spared.
+    between = np.array([[np.hypot(10.0, 2.0) + 3.3, np.arctan2(2.0, 10.0)]])
+    assoc = associate_unknown(ps, between, p)
+    assert (assoc.slot < 0).all() and not assoc.new.any()
+    spared = ps.copy()
+    observe(spared, between, np.array([-1]), p, 1, 0)
+    assert (spared.labels[:, 1] == 8).all()
