@@ -309,6 +309,8 @@ class Agent:
         self._alias: dict[int, int] = {}
         self._alias_sorted: tuple[np.ndarray, np.ndarray] | None = None  # keys, values
         self._renames = 0  # calls of _renamed so far
+        # Per sender: (renames then, its labels, them aliased), see _aliased.
+        self._alias_cache: dict[int, tuple[int, np.ndarray, np.ndarray]] = {}
 
     @property
     def deadline(self) -> float | None:
@@ -470,9 +472,20 @@ class Agent:
                     self._alias[k] = b
             self._alias[a] = b
 
-    def _aliased(self, labels: np.ndarray) -> np.ndarray:
+    def _aliased(self, labels: np.ndarray, sender: int) -> np.ndarray:
         """A neighbour's labels with our aliases applied (a slot whose label then occurs
-        twice in its particle is dropped)."""
+        twice in its particle is dropped). A neighbour's labels rarely change from one
+        iteration to the next: the last answer per sender is reused while they and our
+        aliases stay the same."""
+        cached = self._alias_cache.get(sender)
+        if (cached is not None and cached[0] == self._renames
+                and np.array_equal(cached[1], labels)):
+            return cached[2]
+        out = self._apply_aliases(labels)
+        self._alias_cache[sender] = (self._renames, labels.copy(), out)
+        return out
+
+    def _apply_aliases(self, labels: np.ndarray) -> np.ndarray:
         if self._alias_sorted is None:
             if not self._alias:
                 return labels
@@ -767,7 +780,8 @@ class Agent:
             associated.append(labels)
         if mine is not None and self._renames != renames:
             # Our labels were renamed meanwhile: in the earlier neighbours' labels too.
-            associated = [self._aliased(labels) for labels in associated]
+            associated = [self._aliased(labels, m.sender)
+                          for m, labels in zip(msgs, associated, strict=True)]
         # Views once every association is done: an alignment made before our labels
         # changed would let a landmark we hold under a new label be copied in again.
         views = [self._view(step, m, float(w), labels)
@@ -811,7 +825,7 @@ class Agent:
         ``best_labels``) with the neighbour's: pairs take the smaller label on both
         sides. Returns the neighbour's labels so relabelled, and whether any pair was
         found (then ours may have changed too)."""
-        labels = self._aliased(m.labels)
+        labels = self._aliased(m.labels, m.sender)
         b = int(np.argmax(m.log_w))
         used = labels[b] >= 0
         theirs = labels[b, used]

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from agents.fastslam import assign_one_to_one, observation_model
+from agents.fastslam import observation_model
 from agents.global_association import relabel
 from agents.linalg import inv2, mahalanobis2
 from agents.particles import ParticleSet
@@ -38,9 +38,18 @@ def scan_matches(pose: np.ndarray, means: np.ndarray, covs: np.ndarray, obs: np.
     nu = obs[:, None, :] - zhat[None, :, :]  # (Z, K, 2)
     nu[..., 1] = wrap_angle(nu[..., 1])
     d2 = mahalanobis2(nu, S_inv[None])
-    score = np.where(d2 < gate, d2 + np.log(det)[None, :], np.inf)[None]  # (1, Z, K)
-    slot = assign_one_to_one(score, cand)[0]
-    return slot[slot >= 0]
+    score = np.where(d2 < gate, d2 + np.log(det)[None, :], np.inf)  # (Z, K)
+    # ``fastslam.assign_one_to_one`` for one particle: the gated pairs best first (ties
+    # in row-major order, as its argmin takes them), each observation and landmark once.
+    flat = np.nonzero(np.isfinite(score.ravel()))[0]
+    flat = flat[np.argsort(score.ravel()[flat], kind="stable")]
+    z_used, k_used, seen = set(), set(), []
+    for z, k in zip(*np.divmod(flat, score.shape[1]), strict=True):
+        if z not in z_used and k not in k_used:
+            z_used.add(z)
+            k_used.add(k)
+            seen.append(cand[k])
+    return np.array(seen, dtype=np.intp)
 
 
 class CoSeen:

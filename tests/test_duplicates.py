@@ -2,10 +2,15 @@
 seen in one scan never merged however close."""
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from agents.duplicates import CoSeen, find_duplicates, merge_labels, scan_matches
+from agents.fastslam import assign_one_to_one, observation_model
 from agents.global_association import best_map
+from agents.linalg import inv2, mahalanobis2
 from agents.particles import ParticleSet
+from agents.se2 import wrap_angle
 
 R = np.diag([0.1**2, np.deg2rad(1.0) ** 2])
 
@@ -81,3 +86,24 @@ def test_pairs_seen_together_follow_a_relabelling() -> None:
     far = CoSeen(0.5)
     far.add_scan(np.array([3, 9]), np.array([[0.0, 0.0], [1.0, 0.0]]))
     assert len(far) == 0  # farther apart than its radius: never a merge candidate anyway
+
+
+@given(st.integers(0, 10_000))
+@settings(max_examples=40, deadline=None)
+def test_scan_matches_takes_the_pairs_of_the_filters_assignment(seed: int) -> None:
+    """The same landmarks as ``fastslam.assign_one_to_one`` gives one particle."""
+    rng = np.random.default_rng(seed)
+    means = rng.uniform(-15, 15, (12, 2))
+    covs = np.tile(rng.uniform(0.05, 2.0) * np.eye(2), (12, 1, 1))
+    pose = np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
+    obs = _observe(pose, means[rng.permutation(12)[:7]] + rng.normal(0, 0.8, (7, 2)))
+    R2 = np.diag([1.0, np.deg2rad(10.0) ** 2])
+    zhat, _, S = observation_model(pose[None, :], means, covs, R2)
+    S_inv, det = inv2(S)
+    nu = obs[:, None, :] - zhat[None]
+    nu[..., 1] = wrap_angle(nu[..., 1])
+    d2 = mahalanobis2(nu, S_inv[None])
+    score = np.where(d2 < 9.21, d2 + np.log(det)[None, :], np.inf)[None]
+    want = assign_one_to_one(score, np.arange(12))[0]
+    got = scan_matches(pose, means, covs, obs, R2, 9.21, 100.0)
+    assert sorted(got.tolist()) == sorted(want[want >= 0].tolist())
