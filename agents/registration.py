@@ -143,19 +143,6 @@ def transform_compatible(T_a: np.ndarray, P_a: np.ndarray, T_b: np.ndarray, P_b:
     return bool(d @ np.linalg.solve(P_a + P_b, d) < gate)
 
 
-def fuse_estimates(T_a: np.ndarray, P_a: np.ndarray, T_b: np.ndarray, P_b: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Two independent estimates of one transform fused in information form, around T_a
-    (heading wrapped).   T_* : (3,);  P_* : (3, 3)  ->  T (3,), P (3, 3)"""
-    Y_a, Y_b = np.linalg.inv(P_a), np.linalg.inv(P_b)
-    d = np.asarray(T_b, dtype=float) - T_a
-    d[2] = wrap_angle(d[2])
-    P = np.linalg.inv(Y_a + Y_b)
-    T = T_a + P @ (Y_b @ d)
-    T[2] = wrap_angle(T[2])
-    return T, 0.5 * (P + P.T)
-
-
 def _pairs(means: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (i < j) where either is among the other's k nearest: a frame-invariant choice,
     so both maps pick the same pairs among the landmarks they share.  ->  i, j (M,)"""

@@ -10,7 +10,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agents.registration import (
-    fuse_estimates,
     register,
     transform_compatible,
 )
@@ -178,16 +177,9 @@ def test_time_100_by_100() -> None:
     assert np.median(times) < 0.08
 
 
-def test_compatible_and_fuse() -> None:
+def test_transforms_compatible_across_the_heading_wrap() -> None:
     P = np.diag([0.1, 0.1, 0.01])
     a = np.array([1.0, 2.0, np.pi - 0.01])
     b = np.array([1.2, 2.1, -np.pi + 0.01])  # close across the heading wrap
     assert transform_compatible(a, P, b, P)
     assert not transform_compatible(a, P, b + np.array([3.0, 0.0, 0.0]), P)
-    T, C = fuse_estimates(a, P, b, P)
-    assert np.allclose(T[:2], [1.1, 2.05])
-    assert abs(wrap_angle(T[2] - np.pi)) < 1e-9
-    assert np.allclose(C, P / 2)
-    # A much more certain estimate dominates.
-    T, _ = fuse_estimates(a, P, b, P / 1e6)
-    assert np.allclose(T[:2], b[:2], atol=1e-5)
