@@ -752,7 +752,7 @@ class Agent:
         reg = register(mine, mine_covs + floor, means, covs + floor, prior, self._reg_rng,
                        gate=self.config.map_gate)
         # One that contradicts the detections is not taken: maps alike in two places
-        # (seen: a registration 53 degrees off the detections, with 17 inliers to 10).
+        # can register confidently and wrongly.
         return None if reg is None or not reg.prior_used else reg.T
 
     def _confirmed_map(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
