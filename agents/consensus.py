@@ -240,6 +240,30 @@ def _near_existing(ps: ParticleSet, rows: np.ndarray, means: np.ndarray, covs: n
     return (d2 < gate).any(axis=1)
 
 
+def _paired_d2(ps: ParticleSet, view: NeighbourView, floor: float = 0.0
+               ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Squared Mahalanobis distance of each of our landmarks to the paired neighbour
+    particle's estimate of it, under both covariances (plus ``floor``^2 I), and which
+    slots both hold; None when no slot is held by both.
+
+    ->  (d2 shape (N, W), held shape (N, W)), W = ps.width; d2 is meaningless where
+    not held
+    """
+    width = ps.width
+    if width == 0:
+        return None
+    has = (view.align[:, :width] >= 0) & (ps.labels[:, :width] >= 0)
+    if not has.any():
+        return None
+    d = ps.means[:, :width] - _gather(view.means, view, width)
+    S = ps.covs[:, :width] + _gather(view.covs, view, width)
+    if floor > 0:
+        S = S + floor**2 * np.eye(2)
+    S_inv, _ = inv2(S)
+    with np.errstate(invalid="ignore", divide="ignore"):  # unaligned slots: masked
+        return mahalanobis2(d, S_inv), has
+
+
 def consistent(ps: ParticleSet, view: NeighbourView, gate: float, floor: float
                ) -> tuple[NeighbourView, int]:
     """The view with the landmarks that disagree with ours left out of its alignment, so
@@ -249,21 +273,15 @@ def consistent(ps: ParticleSet, view: NeighbourView, gate: float, floor: float
     association, or a frame that is off) to the middle. Also returns how many of the
     best particle's landmarks were so left out.  ->  (NeighbourView, int)
     """
-    width = ps.width
-    if width == 0:
+    paired = _paired_d2(ps, view, floor)
+    if paired is None:
         return view, 0
-    has = (view.align[:, :width] >= 0) & (ps.labels[:, :width] >= 0)
-    if not has.any():
-        return view, 0
-    d = ps.means[:, :width] - _gather(view.means, view, width)
-    S_inv, _ = inv2(ps.covs[:, :width] + _gather(view.covs, view, width)
-                    + floor**2 * np.eye(2))
-    with np.errstate(invalid="ignore"):  # unaligned slots: masked
-        off = has & ~(mahalanobis2(d, S_inv) < gate)
+    d2, has = paired
+    off = has & ~(d2 < gate)
     if not off.any():
         return view, 0
     align = view.align.copy()
-    align[:, :width][off] = -1
+    align[:, :ps.width][off] = -1
     return replace(view, align=align), int(off[ps.best()].sum())
 
 
@@ -275,15 +293,11 @@ def cross_log_likelihood(ps: ParticleSet, view: NeighbourView) -> np.ndarray:
 
     ->  shape (N,)
     """
-    width = ps.width
-    if width == 0:
+    paired = _paired_d2(ps, view)
+    if paired is None:
         return np.zeros(ps.n)
-    has = (view.align[:, :width] >= 0) & (ps.labels[:, :width] >= 0)
-    if not has.any():
-        return np.zeros(ps.n)
-    d = ps.means[:, :width] - _gather(view.means, view, width)
-    S_inv, _ = inv2(ps.covs[:, :width] + _gather(view.covs, view, width))
-    return np.where(has, -0.5 * mahalanobis2(d, S_inv), 0.0).sum(axis=1)
+    d2, has = paired
+    return np.where(has, -0.5 * d2, 0.0).sum(axis=1)
 
 
 def weight_consensus_weights(ps: ParticleSet, views: list[NeighbourView],

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# scipy.special's chi-square quantile: scipy.stats would add a second to every agent's start.
+# scipy.special's chi-square quantile: scipy.stats is slow to import, at every agent's start.
 from scipy.special import chdtri
 
 from agents.linalg import inv2
